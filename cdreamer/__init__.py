@@ -1,0 +1,1 @@
+"""The `cdreamer` command: one entry point for every component."""

@@ -1,0 +1,3 @@
+from cdreamer.cli import main
+
+main()

@@ -1,0 +1,3 @@
+from replay_server.cli import main
+
+main()

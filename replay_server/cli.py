@@ -1,0 +1,119 @@
+"""`python -m replay_server` / `cdreamer replay-server`: run the replay service."""
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+from replay_server.admission import ADMISSIONS
+from replay_server.buffer import BufferConfig, ReplayBuffer
+from replay_server.sampling import SAMPLINGS
+from replay_server.service import ReplayServer, ServerOptions
+from replay_server.tensors import parse_field_spec
+
+log = logging.getLogger("replay_server")
+TOKEN_ENV = "REPLAY_AUTH_TOKEN"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="replay-server", description="The continual-dreamer replay "
+                                "service: admission, sampling and rate limiting over gRPC.")
+    p.add_argument("--data-dir", required=True, type=Path, help="where episodes and state live")
+    p.add_argument("--capacity-steps", required=True, type=int, help="capacity in steps")
+    p.add_argument("--admission", default="fifo", choices=sorted(ADMISSIONS))
+    p.add_argument("--sampling", default="uniform", choices=sorted(SAMPLINGS))
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=50051, help="0 picks a free port (printed)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--recent-fraction", type=float, default=0.5,
+                   help="recent sampling: share of draws from the triangular distribution")
+    p.add_argument("--reward-temperature", type=float, default=1.0, help="reward sampling")
+    p.add_argument("--reward-field", default="reward", help="field summed into episode return")
+    p.add_argument("--coverage-field", default="obs", help="field coverage admission embeds")
+    p.add_argument("--samples-per-insert", type=float, default=0.0,
+                   help="rate limit: sampled steps per inserted step (0: none)")
+    p.add_argument("--min-steps", type=int, default=0, help="rate limit: steps before sampling")
+    p.add_argument("--field", action="append", default=[], metavar="NAME:DTYPE:SHAPE",
+                   help="fix the signature up front, e.g. obs:uint8:64x64x3 (repeat per field)")
+    p.add_argument("--no-fsync", dest="fsync", action="store_false",
+                   help="acknowledge inserts once written to the OS, not synced to disk")
+    p.add_argument("--allow-nonfinite", action="store_true", help="accept NaN/inf in floats")
+    p.add_argument("--snapshot-every", type=int, default=1000,
+                   help="inserts between automatic snapshots")
+    p.add_argument("--auth-token", default=os.environ.get(TOKEN_ENV),
+                   help=f"require 'authorization: Bearer TOKEN' (default: ${TOKEN_ENV})")
+    p.add_argument("--tls-cert", type=Path, help="PEM certificate chain (with --tls-key)")
+    p.add_argument("--tls-key", type=Path, help="PEM private key (with --tls-cert)")
+    p.add_argument("--max-message-mb", type=float, default=16.0,
+                   help="largest gRPC message either way")
+    p.add_argument("--workers", type=int, default=16, help="gRPC handler threads")
+    p.add_argument("--grace", type=float, default=10.0, help="seconds to drain on SIGTERM")
+    p.add_argument("--status-interval", type=float, default=60.0, help="seconds between status lines")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return p
+
+
+def _flag(message: str) -> str:
+    """Names the flag in a config error: 'capacity_steps: ...' -> '--capacity-steps: ...'."""
+    name, sep, rest = message.partition(":")
+    return f"--{name.replace('_', '-')}:{rest}" if sep and name.isidentifier() else message
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if bool(args.tls_cert) != bool(args.tls_key):
+        parser.error("--tls-cert and --tls-key go together")
+    for flag, value in (("--port", 0 <= args.port <= 65535), ("--workers", args.workers > 0),
+                        ("--max-message-mb", args.max_message_mb > 0),
+                        ("--status-interval", args.status_interval > 0)):
+        if not value:
+            parser.error(f"{flag}: invalid value")
+    try:
+        signature = dict(parse_field_spec(s) for s in args.field) or None
+        tls = [path.read_bytes() for path in (args.tls_cert, args.tls_key)] if args.tls_cert else [None, None]
+        config = BufferConfig(
+            capacity_steps=args.capacity_steps, admission=args.admission, sampling=args.sampling,
+            seed=args.seed, recent_fraction=args.recent_fraction,
+            reward_temperature=args.reward_temperature, reward_field=args.reward_field,
+            coverage_field=args.coverage_field, samples_per_insert=args.samples_per_insert,
+            min_steps=args.min_steps, fsync=args.fsync, allow_nonfinite=args.allow_nonfinite,
+            snapshot_every=args.snapshot_every, signature=signature)
+        buffer = ReplayBuffer(config, args.data_dir)
+        server = ReplayServer(buffer, ServerOptions(
+            host=args.host, port=args.port, max_message_bytes=int(args.max_message_mb * 2**20),
+            workers=args.workers, auth_token=args.auth_token, tls_cert=tls[0], tls_key=tls[1],
+            seed=args.seed))
+    except (ValueError, OSError) as e:
+        parser.error(_flag(str(e)))
+    print(f"replay server listening on {args.host}:{server.port}", flush=True)
+    log.info("admission %s, sampling %s, capacity %d steps, data dir %s", args.admission,
+             args.sampling, args.capacity_steps, args.data_dir)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    _report_until(stop, buffer, args.status_interval)
+    log.info("shutting down: draining for up to %.0f s", args.grace)
+    server.stop(args.grace)
+    log.info("stopped cleanly")
+
+
+def _report_until(stop: threading.Event, buffer: ReplayBuffer, interval: float) -> None:
+    """Logs a status line every `interval` seconds until `stop` is set."""
+    last, then = buffer.info(), time.monotonic()
+    while not stop.wait(interval):
+        info, now = buffer.info(), time.monotonic()
+        dt = now - then
+        rate = {k: (info[k] - last[k]) / dt for k in
+                ("episodes_received", "steps_received", "batches_sampled", "steps_sampled")}
+        log.info("status: %d episodes, %d/%d steps; insert %.1f episodes/s (%.0f steps/s); "
+                 "sample %.1f batches/s (%.0f steps/s)", info["num_episodes"], info["num_steps"],
+                 info["capacity_steps"], rate["episodes_received"], rate["steps_received"],
+                 rate["batches_sampled"], rate["steps_sampled"])
+        last, then = info, now

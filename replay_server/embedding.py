@@ -1,0 +1,145 @@
+"""Fixed random episode embeddings for coverage-maximisation admission.
+
+Coverage maximisation (Isele & Cosgun 2018, as used by Continual-Dreamer)
+scores an incoming episode by how far its embedding lies from the stored
+episodes' embeddings. The embedding network is seeded and never trained: it
+only has to map similar episodes to nearby points, and it must not drift, or
+priorities computed at different times would not be comparable.
+
+The paper embeds the 64x64 RGB sequence with a ConvLSTM (64 filters, 3x3) and
+keeps the whole final cell state (64x64x64 floats, 1 MiB per episode). This
+module keeps the idea but shrinks it: frames are average-pooled to ~16x16, the
+cell has 32 channels, and its final state is pooled to 4x4, giving 512 floats.
+Non-image fields go through a small random MLP instead (128 floats).
+
+Measured on one core (OPENBLAS_NUM_THREADS=1), T=100 episodes:
+64x64x3 uint8 images ~17 ms, 7x7x3 uint8 symbolic grids ~0.5 ms.
+Outputs are bit-identical for the same seed and input on the same machine and
+numpy build; a different BLAS kernel (another CPU) may change the last bits.
+"""
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+
+_HIDDEN = 32  # ConvLSTM cell channels
+_POOLED = 4  # final cell state is pooled to _POOLED x _POOLED
+_MLP_SIZES = (256, 64)
+_EPS = 1e-12
+
+
+def _avg_pool(x: np.ndarray, fh: int, fw: int) -> np.ndarray:
+    """Average fh x fw blocks over axes -3, -2 of x, cropping any remainder."""
+    h, w = x.shape[-3] // fh, x.shape[-2] // fw
+    x = x[..., : h * fh, : w * fw, :]
+    x = x.reshape(*x.shape[:-3], h, fh, w, fw, x.shape[-1])
+    return x.sum(axis=-4).sum(axis=-2) / (fh * fw)  # ~4x faster than one two-axis mean
+
+
+def _patches3x3(padded: np.ndarray) -> np.ndarray:
+    """Rows of all 3x3 patches of padded [..., H+2, W+2, K]: [N*H*W, 9*K].
+
+    A 'same' 3x3 convolution of the unpadded array is then one matmul.
+    """
+    windows = sliding_window_view(padded, (3, 3), axis=(-3, -2))  # [..., H, W, K, 3, 3]
+    windows = np.moveaxis(windows, -3, -1)  # channels innermost: makes the copy below ~4x faster
+    return windows.reshape(-1, 9 * padded.shape[-1])
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    with np.errstate(over="ignore"):  # exp(-x) -> inf for x << 0 still gives the right 0.0
+        return 1.0 / (1.0 + np.exp(-x))
+
+
+def _l2_normalise(v: np.ndarray) -> np.ndarray:
+    return (v / max(float(np.linalg.norm(v)), _EPS)).astype(np.float32)
+
+
+class EpisodeEmbedder:
+    """Embeds an episode array [T, *field_shape] into a unit vector of length `dim`.
+
+    Image fields (H, W, C) with C in {1, 3, 4} and H, W >= 8 use a ConvLSTM;
+    everything else uses a per-step MLP. Smaller "images" such as 7x7x3
+    MiniGrid observations are symbolic grids, so they take the MLP path.
+    """
+
+    def __init__(self, field_shape: tuple[int, ...], seed: int = 0):
+        self.field_shape = tuple(field_shape)
+        rng = np.random.default_rng(seed)
+        fs = self.field_shape
+        self.is_image = len(fs) == 3 and fs[2] in (1, 3, 4) and fs[0] >= 8 and fs[1] >= 8
+        if self.is_image:
+            height, width, channels = fs
+            self._pool = (max(1, height // 16), max(1, width // 16))
+            pooled_h, pooled_w = height // self._pool[0], width // self._pool[1]
+            self._out_pool = (pooled_h // _POOLED, pooled_w // _POOLED)
+            # Each step convolves the frame and the hidden state together (their
+            # channels concatenated), with one kernel per gate (input, forget,
+            # output, candidate): four [9K, 32] matmuls run ~2.5x faster than
+            # one [9K, 128] under single-threaded OpenBLAS. Frame and hidden
+            # weights are scaled by their own fan-in so the few image channels
+            # are not drowned out by the 32 hidden ones.
+            fan_in = np.array([9 * channels] * channels + [9 * _HIDDEN] * _HIDDEN)
+            self._kernels = [
+                (rng.standard_normal((3, 3, channels + _HIDDEN, _HIDDEN)) / np.sqrt(fan_in)[:, None])
+                .astype(np.float32)
+                .reshape(-1, _HIDDEN)
+                for _ in range(4)
+            ]
+            self._bias = [0.0, 1.0, 0.0, 0.0]  # forget gate starts mostly open
+            self.dim = _POOLED * _POOLED * _HIDDEN
+        else:
+            sizes = (int(np.prod(fs)), *_MLP_SIZES)
+            self._mlp = [self._normal(rng, n_in, n_out) for n_in, n_out in zip(sizes, sizes[1:])]
+            self.dim = 2 * _MLP_SIZES[-1]
+
+    @staticmethod
+    def _normal(rng: np.random.Generator, fan_in: int, fan_out: int) -> np.ndarray:
+        return (rng.standard_normal((fan_in, fan_out)) / np.sqrt(fan_in)).astype(np.float32)
+
+    def __call__(self, episode: np.ndarray) -> np.ndarray:
+        episode = np.asarray(episode)
+        if episode.ndim == 0 or episode.shape[1:] != self.field_shape or episode.shape[0] == 0:
+            raise ValueError(
+                f"expected an episode of shape [T, {', '.join(map(str, self.field_shape))}]"
+                f" with T >= 1, got {episode.shape}"
+            )
+        return self._convlstm(episode) if self.is_image else self._mlp_features(episode)
+
+    def _convlstm(self, episode: np.ndarray) -> np.ndarray:
+        frames = episode.astype(np.float32)
+        if episode.dtype == np.uint8:
+            frames /= 255.0
+        frames = _avg_pool(frames, *self._pool)
+        _, h, w, channels = frames.shape
+        # Frame and hidden state side by side inside a zero border, which is
+        # the 'same' padding of the convolution.
+        padded = np.zeros((h + 2, w + 2, channels + _HIDDEN), np.float32)
+        cell = np.zeros((h * w, _HIDDEN), np.float32)
+        for frame in frames:
+            padded[1:-1, 1:-1, :channels] = frame
+            patches = _patches3x3(padded)
+            i, f, o, g = (patches @ k + b for k, b in zip(self._kernels, self._bias))
+            cell = _sigmoid(f) * cell + _sigmoid(i) * np.tanh(g)
+            padded[1:-1, 1:-1, channels:] = (_sigmoid(o) * np.tanh(cell)).reshape(h, w, _HIDDEN)
+        ph, pw = self._out_pool
+        cell = cell.reshape(h, w, _HIDDEN)[: _POOLED * ph, : _POOLED * pw]
+        return _l2_normalise(_avg_pool(cell, ph, pw).ravel())
+
+    def _mlp_features(self, episode: np.ndarray) -> np.ndarray:
+        features = episode.reshape(len(episode), -1).astype(np.float32)
+        for weights in self._mlp:
+            features = np.tanh(features @ weights)
+        # Mean summarises the whole episode; the last step keeps some notion
+        # of where it ended up, which a mean alone would blur away.
+        return _l2_normalise(np.concatenate([features.mean(axis=0), features[-1]]))
+
+
+def median_distance(embedding: np.ndarray, others: np.ndarray) -> float:
+    """Median Euclidean distance from embedding [D] to each row of others [N, D].
+
+    Returns 0.0 for N == 0: an episode arriving in an empty buffer has nothing
+    to be far from, and the buffer keeps it anyway since it is under capacity.
+    """
+    if len(others) == 0:
+        return 0.0
+    return float(np.median(np.linalg.norm(np.asarray(others) - embedding, axis=1)))

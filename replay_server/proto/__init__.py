@@ -1,0 +1,1 @@
+"""Generated protobuf and gRPC stubs for protos/replay/v1/replay.proto."""

@@ -1,0 +1,158 @@
+from google.protobuf.internal import containers as _containers
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class Tensor(_message.Message):
+    __slots__ = ("dtype", "shape", "data")
+    DTYPE_FIELD_NUMBER: _ClassVar[int]
+    SHAPE_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    dtype: str
+    shape: _containers.RepeatedScalarFieldContainer[int]
+    data: bytes
+    def __init__(self, dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., data: _Optional[bytes] = ...) -> None: ...
+
+class Episode(_message.Message):
+    __slots__ = ("fields", "metadata", "score")
+    class FieldsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: Tensor
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+    class MetadataEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
+    FIELDS_FIELD_NUMBER: _ClassVar[int]
+    METADATA_FIELD_NUMBER: _ClassVar[int]
+    SCORE_FIELD_NUMBER: _ClassVar[int]
+    fields: _containers.MessageMap[str, Tensor]
+    metadata: _containers.ScalarMap[str, str]
+    score: float
+    def __init__(self, fields: _Optional[_Mapping[str, Tensor]] = ..., metadata: _Optional[_Mapping[str, str]] = ..., score: _Optional[float] = ...) -> None: ...
+
+class InsertEpisodesRequest(_message.Message):
+    __slots__ = ("episodes",)
+    EPISODES_FIELD_NUMBER: _ClassVar[int]
+    episodes: _containers.RepeatedCompositeFieldContainer[Episode]
+    def __init__(self, episodes: _Optional[_Iterable[_Union[Episode, _Mapping]]] = ...) -> None: ...
+
+class InsertEpisodesResponse(_message.Message):
+    __slots__ = ("episodes_received", "episodes_admitted")
+    EPISODES_RECEIVED_FIELD_NUMBER: _ClassVar[int]
+    EPISODES_ADMITTED_FIELD_NUMBER: _ClassVar[int]
+    episodes_received: int
+    episodes_admitted: int
+    def __init__(self, episodes_received: _Optional[int] = ..., episodes_admitted: _Optional[int] = ...) -> None: ...
+
+class SampleSequencesRequest(_message.Message):
+    __slots__ = ("batch_size", "sequence_length", "num_batches", "max_message_bytes", "timeout_seconds")
+    BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_LENGTH_FIELD_NUMBER: _ClassVar[int]
+    NUM_BATCHES_FIELD_NUMBER: _ClassVar[int]
+    MAX_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
+    TIMEOUT_SECONDS_FIELD_NUMBER: _ClassVar[int]
+    batch_size: int
+    sequence_length: int
+    num_batches: int
+    max_message_bytes: int
+    timeout_seconds: float
+    def __init__(self, batch_size: _Optional[int] = ..., sequence_length: _Optional[int] = ..., num_batches: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., timeout_seconds: _Optional[float] = ...) -> None: ...
+
+class SampleSequencesResponse(_message.Message):
+    __slots__ = ("fields", "batch_index", "row_start", "last_chunk")
+    class FieldsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: Tensor
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+    FIELDS_FIELD_NUMBER: _ClassVar[int]
+    BATCH_INDEX_FIELD_NUMBER: _ClassVar[int]
+    ROW_START_FIELD_NUMBER: _ClassVar[int]
+    LAST_CHUNK_FIELD_NUMBER: _ClassVar[int]
+    fields: _containers.MessageMap[str, Tensor]
+    batch_index: int
+    row_start: int
+    last_chunk: bool
+    def __init__(self, fields: _Optional[_Mapping[str, Tensor]] = ..., batch_index: _Optional[int] = ..., row_start: _Optional[int] = ..., last_chunk: _Optional[bool] = ...) -> None: ...
+
+class GetInfoRequest(_message.Message):
+    __slots__ = ("group_by",)
+    GROUP_BY_FIELD_NUMBER: _ClassVar[int]
+    group_by: str
+    def __init__(self, group_by: _Optional[str] = ...) -> None: ...
+
+class FieldSpec(_message.Message):
+    __slots__ = ("name", "dtype", "shape")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    DTYPE_FIELD_NUMBER: _ClassVar[int]
+    SHAPE_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    dtype: str
+    shape: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, name: _Optional[str] = ..., dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ...) -> None: ...
+
+class GetInfoResponse(_message.Message):
+    __slots__ = ("num_episodes", "num_steps", "capacity_steps", "admission", "sampling", "episodes_received", "steps_received", "signature", "steps_sampled", "batches_sampled", "samples_per_insert", "episodes_by_group", "steps_by_group")
+    class EpisodesByGroupEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: int
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[int] = ...) -> None: ...
+    class StepsByGroupEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: int
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[int] = ...) -> None: ...
+    NUM_EPISODES_FIELD_NUMBER: _ClassVar[int]
+    NUM_STEPS_FIELD_NUMBER: _ClassVar[int]
+    CAPACITY_STEPS_FIELD_NUMBER: _ClassVar[int]
+    ADMISSION_FIELD_NUMBER: _ClassVar[int]
+    SAMPLING_FIELD_NUMBER: _ClassVar[int]
+    EPISODES_RECEIVED_FIELD_NUMBER: _ClassVar[int]
+    STEPS_RECEIVED_FIELD_NUMBER: _ClassVar[int]
+    SIGNATURE_FIELD_NUMBER: _ClassVar[int]
+    STEPS_SAMPLED_FIELD_NUMBER: _ClassVar[int]
+    BATCHES_SAMPLED_FIELD_NUMBER: _ClassVar[int]
+    SAMPLES_PER_INSERT_FIELD_NUMBER: _ClassVar[int]
+    EPISODES_BY_GROUP_FIELD_NUMBER: _ClassVar[int]
+    STEPS_BY_GROUP_FIELD_NUMBER: _ClassVar[int]
+    num_episodes: int
+    num_steps: int
+    capacity_steps: int
+    admission: str
+    sampling: str
+    episodes_received: int
+    steps_received: int
+    signature: _containers.RepeatedCompositeFieldContainer[FieldSpec]
+    steps_sampled: int
+    batches_sampled: int
+    samples_per_insert: float
+    episodes_by_group: _containers.ScalarMap[str, int]
+    steps_by_group: _containers.ScalarMap[str, int]
+    def __init__(self, num_episodes: _Optional[int] = ..., num_steps: _Optional[int] = ..., capacity_steps: _Optional[int] = ..., admission: _Optional[str] = ..., sampling: _Optional[str] = ..., episodes_received: _Optional[int] = ..., steps_received: _Optional[int] = ..., signature: _Optional[_Iterable[_Union[FieldSpec, _Mapping]]] = ..., steps_sampled: _Optional[int] = ..., batches_sampled: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., episodes_by_group: _Optional[_Mapping[str, int]] = ..., steps_by_group: _Optional[_Mapping[str, int]] = ...) -> None: ...
+
+class CheckpointRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class CheckpointResponse(_message.Message):
+    __slots__ = ("path",)
+    PATH_FIELD_NUMBER: _ClassVar[int]
+    path: str
+    def __init__(self, path: _Optional[str] = ...) -> None: ...

@@ -1,0 +1,96 @@
+"""Sampling rules: which stored episode each sequence of a batch comes from.
+
+A rule turns a `Catalog` (per-episode arrays, arrival order) into a draw
+function `draw(rng, count) -> positions into the catalog`. The start of the
+sequence inside the chosen episode is then uniform over the positions where a
+whole sequence fits (`start_positions`); an episode shorter than the sequence
+starts at 0 and the rest of the row is padding (`valid` false).
+"""
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+Draw = Callable[[np.random.Generator, int], np.ndarray]
+
+
+@dataclass(frozen=True)
+class Catalog:
+    ids: np.ndarray     # int64 [N], oldest first
+    steps: np.ndarray   # int64 [N]
+    ret: np.ndarray     # float64 [N]
+    score: np.ndarray   # float64 [N]
+
+
+def draw_weighted(weights: np.ndarray) -> Draw:
+    cumulative = np.cumsum(weights, dtype=np.float64)
+
+    def draw(rng, count):
+        u = rng.random(count) * cumulative[-1]
+        return np.minimum(np.searchsorted(cumulative, u, side="right"), len(cumulative) - 1)
+
+    return draw
+
+
+def start_positions(rng: np.random.Generator, steps: np.ndarray, length: int) -> np.ndarray:
+    return rng.integers(0, np.maximum(steps - length, 0) + 1)
+
+
+class Uniform:
+    """Uniform over stored steps: an episode is drawn in proportion to its length."""
+
+    name = "uniform"
+
+    def prepare(self, catalog: Catalog) -> Draw:
+        return draw_weighted(catalog.steps)
+
+
+class Recent:
+    """The 50:50 rule: a `fraction` of draws from a triangular distribution over arrival
+    order with its mode at the newest episode, the rest uniform over stored steps."""
+
+    name = "recent"
+
+    def __init__(self, fraction: float = 0.5):
+        self.fraction = fraction
+
+    def prepare(self, catalog):
+        uniform = draw_weighted(catalog.steps)
+        n = len(catalog.ids)
+
+        def draw(rng, count):
+            positions = uniform(rng, count)
+            recent = rng.random(count) < self.fraction
+            triangular = rng.triangular(0, n, n, int(recent.sum()))
+            positions[recent] = np.minimum(triangular.astype(np.int64), n - 1)
+            return positions
+
+        return draw
+
+
+class Reward:
+    """By episode return: softmax(return / temperature) over episodes."""
+
+    name = "reward"
+
+    def __init__(self, temperature: float = 1.0):
+        self.temperature = temperature
+
+    def prepare(self, catalog):
+        logits = catalog.ret / self.temperature
+        return draw_weighted(np.exp(logits - logits.max()))
+
+
+class Uncertainty:
+    """In proportion to Episode.score (e.g. Plan2Explore disagreement computed once by the
+    client before inserting); uniform over episodes while every score is 0."""
+
+    name = "uncertainty"
+
+    def prepare(self, catalog):
+        score = catalog.score
+        return draw_weighted(score if score.sum() > 0 else np.ones_like(score))
+
+
+SAMPLINGS = {rule.name: rule for rule in (Uniform, Recent, Reward, Uncertainty)}

@@ -1,0 +1,190 @@
+"""The data dir: one file per episode, a write-ahead journal, and snapshots.
+
+    DIR/config.json         the settings the stored state depends on (checked on restart)
+    DIR/snapshot.json       the full index at some point, naming the first journal after it
+    DIR/journal-NNNNNN.log  one framed record per committed insert, replayed after the snapshot
+    DIR/episodes/ID.ep      an episode: header, then each field's [T, ...] bytes, then a trailer
+    DIR/incoming/           episodes of streams not yet committed (cleared on start)
+
+An episode is durable once its file is renamed into episodes/ and the journal
+record naming it is synced. Anything on disk that the snapshot plus journal do
+not name (a half-written file, an uncommitted stream, an evicted episode whose
+deletion a crash interrupted) is deleted when the dir is opened, never loaded.
+"""
+
+import json
+import os
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from replay_server.tensors import FieldSpec, Signature, wire_dtype
+
+EPISODE_MAGIC = b"CDEPIS01"
+EPISODE_TRAILER = b"CDEPEND1"
+ALIGN = 64
+FRAME = struct.Struct("<II")  # payload length, crc32 of the payload
+
+
+def _align(n: int, to: int = ALIGN) -> int:
+    return -(-n // to) * to
+
+
+def signature_json(signature: Signature) -> dict:
+    return {name: {"dtype": s.dtype, "shape": list(s.shape)} for name, s in signature.items()}
+
+
+def signature_from_json(data: dict) -> Signature:
+    return {name: FieldSpec(s["dtype"], tuple(s["shape"])) for name, s in data.items()}
+
+
+class EpisodeLayout:
+    """Byte offsets of each field in an episode file; a function of signature and T only."""
+
+    def __init__(self, signature: Signature, steps: int):
+        self.header = json.dumps({"steps": steps, "signature": signature_json(signature)}).encode()
+        offset = _align(len(EPISODE_MAGIC) + 4 + len(self.header))
+        self.offsets = {}
+        for name, spec in signature.items():
+            self.offsets[name] = offset
+            offset = _align(offset + steps * spec.row_bytes())
+        self.trailer_offset = offset
+        self.size = offset + len(EPISODE_TRAILER)
+
+
+def write_episode(path: Path, fields: dict[str, np.ndarray], signature: Signature, steps: int,
+                  fsync: bool) -> None:
+    layout = EpisodeLayout(signature, steps)
+    with open(path, "wb") as f:
+        f.write(EPISODE_MAGIC + struct.pack("<I", len(layout.header)) + layout.header)
+        for name, spec in signature.items():
+            f.seek(layout.offsets[name])
+            f.write(memoryview(np.ascontiguousarray(fields[name], wire_dtype(spec.dtype))).cast("B"))
+        f.seek(layout.trailer_offset)
+        f.write(EPISODE_TRAILER)
+        if fsync:
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def episode_file_ok(path: Path, layout: EpisodeLayout) -> bool:
+    """Cheap completeness check: size, magic and trailer (no full read of tens of GB)."""
+    try:
+        if path.stat().st_size != layout.size:
+            return False
+        with open(path, "rb") as f:
+            head = f.read(len(EPISODE_MAGIC))
+            f.seek(layout.trailer_offset)
+            return head == EPISODE_MAGIC and f.read() == EPISODE_TRAILER
+    except OSError:
+        return False
+
+
+def read_rows(fd: int, layout: EpisodeLayout, signature: Signature, start: int,
+              out: dict[str, np.ndarray]) -> None:
+    """Reads steps [start, start + len(out[name])) of every field straight into `out`."""
+    for name, spec in signature.items():
+        view = memoryview(out[name]).cast("B")
+        offset = layout.offsets[name] + start * spec.row_bytes()
+        if os.preadv(fd, [view], offset) != len(view):
+            raise OSError(f"short read of field {name!r}")
+
+
+def fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(data, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    fsync_dir(path.parent)
+
+
+class Journal:
+    """Append-only records, each framed by its length and crc32; a torn tail is cut off."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        records, good_bytes = self.read(path)
+        self.num_records = len(records)
+        self._file = open(path, "ab")
+        self._file.truncate(good_bytes)
+
+    @staticmethod
+    def read(path: Path) -> tuple[list[dict], int]:
+        """The intact records and the byte length they span."""
+        if not path.exists():
+            return [], 0
+        data = path.read_bytes()
+        records, pos = [], 0
+        while pos + FRAME.size <= len(data):
+            length, crc = FRAME.unpack_from(data, pos)
+            payload = data[pos + FRAME.size: pos + FRAME.size + length]
+            if len(payload) != length or zlib.crc32(payload) != crc:
+                break
+            records.append(json.loads(payload))
+            pos += FRAME.size + length
+        return records, pos
+
+    def append(self, record: dict, fsync: bool) -> None:
+        payload = json.dumps(record).encode()
+        self._file.write(FRAME.pack(len(payload), zlib.crc32(payload)) + payload)
+        self._file.flush()
+        if fsync:
+            os.fsync(self._file.fileno())
+        self.num_records += 1
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class DataDir:
+    def __init__(self, root: Path):
+        self.root = Path(root)
+        self.episodes = self.root / "episodes"
+        self.incoming = self.root / "incoming"
+        self.config_path = self.root / "config.json"
+        self.snapshot_path = self.root / "snapshot.json"
+        for d in (self.root, self.episodes, self.incoming):
+            d.mkdir(parents=True, exist_ok=True)
+        for stale in self.incoming.iterdir():
+            stale.unlink()
+
+    def episode_path(self, episode_id: int) -> Path:
+        return self.episodes / f"{episode_id:012d}.ep"
+
+    def journal_path(self, seq: int) -> Path:
+        return self.root / f"journal-{seq:06d}.log"
+
+    def journal_seqs(self) -> list[int]:
+        return sorted(int(p.stem.split("-")[1]) for p in self.root.glob("journal-*.log"))
+
+    def load(self) -> tuple[dict | None, list[dict], int]:
+        """(snapshot or None, journal records after it in order, the seq to append to)."""
+        snapshot = json.loads(self.snapshot_path.read_text()) if self.snapshot_path.exists() else None
+        first = snapshot["journal_seq"] if snapshot else 0
+        records = []
+        seqs = [s for s in self.journal_seqs() if s >= first]
+        for seq in seqs:
+            records += Journal.read(self.journal_path(seq))[0]
+        return snapshot, records, (seqs[-1] if seqs else first)
+
+    def drop_unreferenced(self, keep: set[int]) -> None:
+        for path in self.episodes.iterdir():
+            if not (path.suffix == ".ep" and path.stem.isdigit() and int(path.stem) in keep):
+                path.unlink()
+
+    def drop_journals_before(self, seq: int) -> None:
+        for old in self.journal_seqs():
+            if old < seq:
+                self.journal_path(old).unlink()
