@@ -265,6 +265,11 @@ class ReplayBuffer:
             self._draw_cache = (self.index.version, catalog, self.selector.prepare(catalog))
         return self._draw_cache[1:]
 
+    def sequence_bytes(self, length: int) -> int:
+        """Bytes of one sampled sequence of `length` steps (0 before the signature is known)."""
+        signature = self.signature or {}
+        return length * (sum(spec.row_bytes() for spec in signature.values()) + 1) if signature else 0
+
     def _layout(self, steps: int) -> EpisodeLayout:
         return _layout(tuple(self.signature.items()), steps)
 

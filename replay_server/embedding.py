@@ -12,8 +12,15 @@ module keeps the idea but shrinks it: frames are average-pooled to ~16x16, the
 cell has 32 channels, and its final state is pooled to 4x4, giving 512 floats.
 Non-image fields go through a small random MLP instead (128 floats).
 
-Measured on one core (OPENBLAS_NUM_THREADS=1), T=100 episodes:
-64x64x3 uint8 images ~17 ms, 7x7x3 uint8 symbolic grids ~0.5 ms.
+Measured on one core of a 2-core AMD EPYC VM (OPENBLAS_NUM_THREADS=1), T=100:
+64x64x3 uint8 images ~118 ms (~95 ms with both cores), 7x7x3 uint8 symbolic
+grids ~0.5 ms. Over half of the image cost is the recurrent 3x3 convolution
+(9.4M multiply-adds per step), so hidden channels or pooled size are the knobs.
+
+With the forget-gate bias of +1 the final cell state mostly reflects the last
+~10 frames: replacing the first half of a 100-frame episode moves its
+embedding by under 1% of what replacing all of it does.
+
 Outputs are bit-identical for the same seed and input on the same machine and
 numpy build; a different BLAS kernel (another CPU) may change the last bits.
 """
@@ -72,19 +79,13 @@ class EpisodeEmbedder:
             self._pool = (max(1, height // 16), max(1, width // 16))
             pooled_h, pooled_w = height // self._pool[0], width // self._pool[1]
             self._out_pool = (pooled_h // _POOLED, pooled_w // _POOLED)
-            # Each step convolves the frame and the hidden state together (their
-            # channels concatenated), with one kernel per gate (input, forget,
-            # output, candidate): four [9K, 32] matmuls run ~2.5x faster than
-            # one [9K, 128] under single-threaded OpenBLAS. Frame and hidden
-            # weights are scaled by their own fan-in so the few image channels
-            # are not drowned out by the 32 hidden ones.
-            fan_in = np.array([9 * channels] * channels + [9 * _HIDDEN] * _HIDDEN)
-            self._kernels = [
-                (rng.standard_normal((3, 3, channels + _HIDDEN, _HIDDEN)) / np.sqrt(fan_in)[:, None])
-                .astype(np.float32)
-                .reshape(-1, _HIDDEN)
-                for _ in range(4)
-            ]
+            # One kernel per gate (input, forget, output, candidate): four
+            # [9K, 32] matmuls run ~2.5x faster than one [9K, 128] one under
+            # single-threaded OpenBLAS. Input and recurrent kernels are scaled
+            # by their own fan-in so the few image channels are not drowned
+            # out by the 32 hidden ones.
+            self._w_x = [self._normal(rng, 9 * channels, _HIDDEN) for _ in range(4)]
+            self._w_h = [self._normal(rng, 9 * _HIDDEN, _HIDDEN) for _ in range(4)]
             self._bias = [0.0, 1.0, 0.0, 0.0]  # forget gate starts mostly open
             self.dim = _POOLED * _POOLED * _HIDDEN
         else:
@@ -99,9 +100,9 @@ class EpisodeEmbedder:
     def __call__(self, episode: np.ndarray) -> np.ndarray:
         episode = np.asarray(episode)
         if episode.ndim == 0 or episode.shape[1:] != self.field_shape or episode.shape[0] == 0:
+            expected = ", ".join(["T", *map(str, self.field_shape)])
             raise ValueError(
-                f"expected an episode of shape [T, {', '.join(map(str, self.field_shape))}]"
-                f" with T >= 1, got {episode.shape}"
+                f"expected an episode of shape [{expected}] with T >= 1, got {episode.shape}"
             )
         return self._convlstm(episode) if self.is_image else self._mlp_features(episode)
 
@@ -110,17 +111,21 @@ class EpisodeEmbedder:
         if episode.dtype == np.uint8:
             frames /= 255.0
         frames = _avg_pool(frames, *self._pool)
-        _, h, w, channels = frames.shape
-        # Frame and hidden state side by side inside a zero border, which is
-        # the 'same' padding of the convolution.
-        padded = np.zeros((h + 2, w + 2, channels + _HIDDEN), np.float32)
+        steps, h, w, _ = frames.shape
+        # The input part of every gate pre-activation does not depend on the
+        # recurrent state, so it is computed for all steps at once.
+        x_patches = _patches3x3(np.pad(frames, [(0, 0), (1, 1), (1, 1), (0, 0)]))
+        x_gates = [
+            (x_patches @ k + b).reshape(steps, h * w, _HIDDEN) for k, b in zip(self._w_x, self._bias)
+        ]
+        # The hidden state lives inside a zero border, which is the 'same' padding.
+        padded_hidden = np.zeros((h + 2, w + 2, _HIDDEN), np.float32)
         cell = np.zeros((h * w, _HIDDEN), np.float32)
-        for frame in frames:
-            padded[1:-1, 1:-1, :channels] = frame
-            patches = _patches3x3(padded)
-            i, f, o, g = (patches @ k + b for k, b in zip(self._kernels, self._bias))
+        for t in range(steps):
+            h_patches = _patches3x3(padded_hidden)
+            i, f, o, g = (x_gate[t] + h_patches @ k for x_gate, k in zip(x_gates, self._w_h))
             cell = _sigmoid(f) * cell + _sigmoid(i) * np.tanh(g)
-            padded[1:-1, 1:-1, channels:] = (_sigmoid(o) * np.tanh(cell)).reshape(h, w, _HIDDEN)
+            padded_hidden[1:-1, 1:-1] = (_sigmoid(o) * np.tanh(cell)).reshape(h, w, _HIDDEN)
         ph, pw = self._out_pool
         cell = cell.reshape(h, w, _HIDDEN)[: _POOLED * ph, : _POOLED * pw]
         return _l2_normalise(_avg_pool(cell, ph, pw).ravel())

@@ -65,6 +65,11 @@ class ReplayServicer(replay_pb2_grpc.ReplayServiceServicer):
         rng = np.random.default_rng([self._seed, next(self._streams)])
         batches = range(request.num_batches) if request.num_batches else itertools.count()
         for batch_index in batches:
+            row_bytes = self.buffer.sequence_bytes(request.sequence_length)
+            if row_bytes > limit:
+                raise ResourceExhausted(
+                    f"sequence_length: one sequence of {request.sequence_length} steps is "
+                    f"{row_bytes} bytes, over the {limit}-byte message limit")
             deadline = _deadline(request.timeout_seconds, context)
             batch = self.buffer.sample(request.batch_size, request.sequence_length, rng,
                                        deadline, context.is_active)
@@ -88,12 +93,8 @@ def _deadline(timeout_seconds: float, context) -> float | None:
 
 def _chunks(batch: dict[str, np.ndarray], batch_index: int, limit: int):
     """Splits a batch by rows into messages of at most about `limit` bytes."""
-    batch_size, length = batch["valid"].shape
-    row_bytes = sum(a[0].nbytes for a in batch.values())
-    if row_bytes > limit:
-        raise ResourceExhausted(f"sequence_length: one sequence of {length} steps is {row_bytes} "
-                                f"bytes, over the {limit}-byte message limit")
-    rows = max(1, limit // row_bytes)
+    batch_size = len(batch["valid"])
+    rows = max(1, limit // sum(a[0].nbytes for a in batch.values()))
     for start in range(0, batch_size, rows):
         stop = min(start + rows, batch_size)
         yield replay_pb2.SampleSequencesResponse(

@@ -1,0 +1,98 @@
+"""Real replay server processes on free ports, and episode makers."""
+
+import os
+import re
+import select
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from replay_server.client import ReplayClient
+
+LISTENING = re.compile(r"listening on (\S+):(\d+)")
+
+
+@dataclass
+class ServerProcess:
+    proc: subprocess.Popen
+    address: str
+    data_dir: Path
+    flags: list[str] = field(default_factory=list)
+
+    def client(self, **kwargs) -> ReplayClient:
+        return ReplayClient(self.address, **kwargs)
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 30) -> int:
+        self.proc.send_signal(sig)
+        return self.proc.wait(timeout)
+
+    def stderr(self) -> str:
+        return self.proc.stderr.read() if self.proc.poll() is not None else ""
+
+
+def launch(data_dir: Path, *flags: str, env: dict | None = None) -> subprocess.Popen:
+    command = [sys.executable, "-m", "replay_server", "--port", "0", "--data-dir", str(data_dir),
+               *flags]
+    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, **(env or {})})
+
+
+def wait_listening(proc: subprocess.Popen, timeout: float = 30) -> str:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        ready, _, _ = select.select([proc.stdout], [], [], 0.1)
+        if ready:
+            line = proc.stdout.readline()
+            if match := LISTENING.search(line):
+                return f"{match[1]}:{match[2]}"
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited with {proc.returncode}: {proc.stderr.read()}")
+    raise TimeoutError("server did not print its address")
+
+
+@pytest.fixture
+def start_server(tmp_path):
+    """start_server(*flags, data_dir=None, capacity=10_000) -> a running ServerProcess."""
+    started = []
+
+    def start(*flags, data_dir=None, capacity=10_000, env=None):
+        data_dir = Path(data_dir or tmp_path / "replay")
+        flags = ["--capacity-steps", str(capacity), *flags]
+        proc = launch(data_dir, *flags, env=env)
+        started.append(proc)
+        server = ServerProcess(proc, wait_listening(proc), data_dir, flags)
+        if not any(f.startswith("--tls") for f in flags):
+            with server.client() as client:
+                client.wait_ready()
+        return server
+
+    yield start
+    for proc in started:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def make_episode(steps: int, rng: np.random.Generator | None = None, obs_shape=(7, 7, 3),
+                 reward: float = 0.0, tag: int = 0) -> dict[str, np.ndarray]:
+    """A Dreamer-style episode; `step` counts 0..T-1 and `tag` is constant, so a sampled row
+    shows which episode and which steps it came from."""
+    rng = rng or np.random.default_rng(0)
+    is_first = np.zeros(steps, bool)
+    is_first[0] = True
+    is_last = np.zeros(steps, bool)
+    is_last[-1] = True
+    return {
+        "obs": rng.integers(0, 255, (steps, *obs_shape), dtype=np.uint8),
+        "action": rng.standard_normal((steps, 3)).astype(np.float32),
+        "reward": np.full(steps, reward, np.float32),
+        "is_first": is_first, "is_last": is_last, "is_terminal": np.zeros(steps, bool),
+        "step": np.arange(steps, dtype=np.int64),
+        "tag": np.full(steps, tag, np.int64),
+    }
