@@ -2,7 +2,8 @@
 
 Measures the real server (a subprocess on a free port, temp data dir) against
 plain grpcio over loopback in the same run, since the machine is shared and
-noisy: the headline figures are the pixel ratios insert/raw and sample/raw.
+noisy: the headline figures are the pixel ratios insert/raw and sample/raw,
+against the mean of raw runs at the start and at the end.
 
 Settings: FIFO admission, uniform sampling, capacity 50k steps (500 episodes)
 for pixels and 200k steps (2000 episodes) for symbolic observations; each
@@ -169,6 +170,7 @@ def _until(end: float, payload: bytes):
 
 
 def measure_raw(duration: float) -> dict:
+    """MB/s of 1 MiB messages on one stream each way, and with one message per upload call."""
     ports, stop = _CTX.Queue(), _CTX.Event()
     proc = _CTX.Process(target=_raw_server, args=(ports, stop))
     proc.start()
@@ -179,8 +181,12 @@ def measure_raw(duration: float) -> dict:
         payload = os.urandom(RAW_MESSAGE)
         upload(iter([payload]))  # connect
         start = time.monotonic()
-        sent = int(upload(_until(start + duration, payload)))
-        up = sent / (time.monotonic() - start) / MB
+        up = int(upload(_until(start + duration, payload))) / (time.monotonic() - start) / MB
+        start, calls = time.monotonic(), 0
+        while time.monotonic() < start + duration / 2:
+            upload(iter([payload]))
+            calls += 1
+        per_call = calls * RAW_MESSAGE / (time.monotonic() - start) / MB
         start = time.monotonic()
         received = sum(len(m) for m in download(str(duration).encode()))
         down = received / (time.monotonic() - start) / MB
@@ -188,7 +194,8 @@ def measure_raw(duration: float) -> dict:
     finally:
         stop.set()
         proc.join()
-    return {"client_to_server_MBps": up, "server_to_client_MBps": down}
+    return {"client_to_server_MBps": up, "server_to_client_MBps": down,
+            "client_to_server_one_message_per_call_MBps": per_call}
 
 
 # ----- admission, in process
@@ -225,11 +232,11 @@ def run(quick: bool) -> dict:
     inserts = [(kind, fsync, writers, per_call)
                for kind in ("pixel", "symbolic") for fsync in (True, False)
                for per_call in ((1, 8) if kind == "pixel" else (1,)) for writers in (1, 2)]
-    steps = len(inserts) + 2 + 1 + 2  # inserts, samples, raw, admission
-    report = {"insert": [], "sample": []}
+    steps = len(inserts) + 2 + 2 + 2  # inserts, samples, raw twice, admission
+    report = {"insert": [], "sample": [], "raw_runs": []}
     with tqdm(total=steps, desc="bench", file=sys.stderr) as bar:
         bar.set_postfix_str("raw grpc")
-        report["raw"] = measure_raw(duration)
+        report["raw_runs"].append(measure_raw(duration))
         bar.update()
         for kind in ("pixel", "symbolic"):
             for fsync in (True, False):
@@ -252,6 +259,11 @@ def run(quick: bool) -> dict:
             report.setdefault("admission", {})[kind] = measure_admission(
                 kind, episodes=10 if quick else (60 if kind == "pixel" else 500))
             bar.update()
+        bar.set_postfix_str("raw grpc")
+        report["raw_runs"].append(measure_raw(duration))
+        bar.update()
+    report["raw"] = {k: float(np.mean([r[k] for r in report["raw_runs"]]))
+                     for k in report["raw_runs"][0]}
     report["ratios"] = ratios(report)
     report["settings"] = {"duration_s": duration, "T": T, "obs_shapes": OBS_SHAPES,
                           "capacity_steps": CAPACITY, "admission": "fifo", "sampling": "uniform",
@@ -288,9 +300,12 @@ def table(title: str, header: list[str], rows: list[list]) -> str:
 def render(report: dict) -> str:
     raw, adm = report["raw"], report["admission"]
     return "\n".join([
-        table("raw grpcio, 1 MiB bytes messages", ["direction", "MB/s"],
-              [["client->server", raw["client_to_server_MBps"]],
-               ["server->client", raw["server_to_client_MBps"]]]),
+        table("raw grpcio, 1 MiB bytes messages (start of run, end of run, mean)",
+              ["direction", "start", "end", "mean MB/s"],
+              [[label, *(r[key] for r in report["raw_runs"]), raw[key]] for label, key in (
+                  ("client->server stream", "client_to_server_MBps"),
+                  ("server->client stream", "server_to_client_MBps"),
+                  ("client->server 1 msg/call", "client_to_server_one_message_per_call_MBps"))]),
         table("insert (one insert() call = episodes_per_call episodes)",
               ["kind", "fsync", "writers", "ep/call", "episodes/s", "MB/s", "p50 ms", "p99 ms"],
               [[r["kind"], "on" if r["fsync"] else "off", r["writers"], r["episodes_per_call"],
@@ -303,7 +318,7 @@ def render(report: dict) -> str:
               [[rule, kind, adm[kind][rule]["embed_us"], adm[kind][rule]["offer_us"],
                 adm[kind][rule]["total_us"]] for rule in ("reservoir", "coverage")
                for kind in adm]),
-        table(f"ratios against raw grpcio (target >= {TARGET:.2f})", ["case", "ratio", ""],
+        table(f"ratios against mean raw grpcio stream (target >= {TARGET:.2f})", ["case", "ratio", ""],
               [[r["case"], f"{r['ratio']:.2f}", r["verdict"]] for r in report["ratios"]]),
     ])
 

@@ -66,6 +66,9 @@ def _flag(message: str) -> str:
 def main(argv: list[str] | None = None) -> None:
     parser = build_parser()
     args = parser.parse_args(argv)
+    stop = threading.Event()  # set up first: a SIGTERM during start-up still stops cleanly
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if bool(args.tls_cert) != bool(args.tls_key):
@@ -95,9 +98,6 @@ def main(argv: list[str] | None = None) -> None:
     print(f"replay server listening on {args.host}:{server.port}", flush=True)
     log.info("admission %s, sampling %s, capacity %d steps, data dir %s", args.admission,
              args.sampling, args.capacity_steps, args.data_dir)
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
     _report_until(stop, buffer, args.status_interval)
     log.info("shutting down: draining for up to %.0f s", args.grace)
     server.stop(args.grace)
