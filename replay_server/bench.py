@@ -86,7 +86,7 @@ def replay_server(kind: str, fsync: bool):
 def _writer(address, kind, per_call, duration, seed, barrier, results):
     """One actor process: pre-generates episodes, then inserts for `duration` seconds."""
     rng = np.random.default_rng(seed)
-    pool = [make_episode(kind, rng) for _ in range(2 * per_call)]
+    pool = [make_episode(kind, rng) for _ in range(max(16, 2 * per_call))]  # 20 MB: cache-cold
     calls = [pool[i:i + per_call] for i in range(0, len(pool), per_call)]
     with ReplayClient(address, max_message_bytes=MESSAGE_LIMIT) as client:
         client.insert(calls[0])  # connect before the clock starts
@@ -215,9 +215,11 @@ def measure_admission(kind: str, episodes: int, stored: int = 2000) -> dict:
         embed_s = 0.0
         start = time.perf_counter()
         for i, o in enumerate(obs):
-            t0 = time.perf_counter()
-            embedding = embedder(o) if name == "coverage" else None
-            embed_s += time.perf_counter() - t0
+            embedding = None
+            if name == "coverage":
+                t0 = time.perf_counter()
+                embedding = embedder(o)
+                embed_s += time.perf_counter() - t0
             rule.offer(Entry(stored + i, T, {}, 0.0, 0.0, embedding=embedding), index)
         total_us = (time.perf_counter() - start) / episodes * 1e6
         result[name] = {"total_us": total_us, "embed_us": embed_s / episodes * 1e6,
@@ -229,31 +231,28 @@ def measure_admission(kind: str, episodes: int, stored: int = 2000) -> dict:
 
 def run(quick: bool) -> dict:
     duration = 1.0 if quick else 6.0
-    inserts = [(kind, fsync, writers, per_call)
-               for kind in ("pixel", "symbolic") for fsync in (True, False)
-               for per_call in ((1, 8) if kind == "pixel" else (1,)) for writers in (1, 2)]
-    steps = len(inserts) + 2 + 2 + 2  # inserts, samples, raw twice, admission
+    per_calls = {"pixel": (1, 8), "symbolic": (1,)}
+    steps = 2 * sum(2 * len(p) + 1 for p in per_calls.values()) + 2 + 2  # + raw, admission
     report = {"insert": [], "sample": [], "raw_runs": []}
     with tqdm(total=steps, desc="bench", file=sys.stderr) as bar:
         bar.set_postfix_str("raw grpc")
         report["raw_runs"].append(measure_raw(duration))
         bar.update()
-        for kind in ("pixel", "symbolic"):
-            for fsync in (True, False):
-                with replay_server(kind, fsync) as address:
-                    bar.set_postfix_str(f"fill {kind}")
-                    fill(address, kind)
-                    for _, _, writers, per_call in [c for c in inserts if c[:2] == (kind, fsync)]:
-                        bar.set_postfix_str(f"insert {kind} x{writers} b{per_call}")
-                        report["insert"].append({
-                            "kind": kind, "fsync": fsync, "writers": writers,
-                            "episodes_per_call": per_call,
-                            **run_writers(address, kind, writers, per_call, duration)})
-                        bar.update()
-                    if not fsync:
-                        bar.set_postfix_str(f"sample {kind}")
-                        report["sample"].append({"kind": kind, **measure_sample(address, duration)})
-                        bar.update()
+        for kind, fsync in [(k, f) for k in per_calls for f in (True, False)]:
+            with replay_server(kind, fsync) as address:
+                bar.set_postfix_str(f"fill {kind}")
+                fill(address, kind)
+                for per_call, writers in [(p, w) for p in per_calls[kind] for w in (1, 2)]:
+                    bar.set_postfix_str(f"insert {kind} x{writers} b{per_call}")
+                    report["insert"].append({
+                        "kind": kind, "fsync": fsync, "writers": writers,
+                        "episodes_per_call": per_call,
+                        **run_writers(address, kind, writers, per_call, duration)})
+                    bar.update()
+                if not fsync:  # the buffer is full by now; fsync plays no part in sampling
+                    bar.set_postfix_str(f"sample {kind}")
+                    report["sample"].append({"kind": kind, **measure_sample(address, duration)})
+                bar.update()
         for kind in ("pixel", "symbolic"):
             bar.set_postfix_str(f"admission {kind}")
             report.setdefault("admission", {})[kind] = measure_admission(

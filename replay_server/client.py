@@ -89,7 +89,9 @@ class ReplayClient:
         messages = [replay_pb2.Episode(fields={k: to_tensor(np.asarray(v)) for k, v in ep.items()},
                                        metadata=meta, score=score)
                     for ep, meta, score in zip(episodes, metadata, scores)]
-        response = self._call(self._stub.InsertEpisodes, _pack(messages), timeout=timeout)
+        # A retry needs a fresh request stream, so the call is rebuilt on each attempt.
+        response = self._call(lambda **kw: self._stub.InsertEpisodes(_pack(messages), **kw),
+                              timeout=timeout)
         return InsertResult(response.episodes_received, response.episodes_admitted)
 
     def sample(self, batch_size: int, sequence_length: int, num_batches: int = 0,

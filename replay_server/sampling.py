@@ -89,7 +89,7 @@ class Uncertainty:
     name = "uncertainty"
 
     def prepare(self, catalog):
-        score = catalog.score
+        score = np.maximum(catalog.score, 0)  # negative scores can only predate this rule
         return draw_weighted(score if score.sum() > 0 else np.ones_like(score))
 
 

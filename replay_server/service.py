@@ -148,11 +148,12 @@ class ReplayServer:
 
     def __init__(self, buffer: ReplayBuffer, options: ServerOptions):
         self.buffer = buffer
-        limits = [("grpc.max_receive_message_length", options.max_message_bytes),
-                  ("grpc.max_send_message_length", options.max_message_bytes)]
+        channel_options = [("grpc.max_receive_message_length", options.max_message_bytes),
+                  ("grpc.max_send_message_length", options.max_message_bytes),
+                  ("grpc.so_reuseport", 0)]  # a second server on a busy port must fail, not share
         interceptors = [BearerTokenInterceptor(options.auth_token)] if options.auth_token else []
         self.server = grpc.server(futures.ThreadPoolExecutor(options.workers),
-                                  options=limits, interceptors=interceptors)
+                                  options=channel_options, interceptors=interceptors)
         replay_pb2_grpc.add_ReplayServiceServicer_to_server(
             ReplayServicer(buffer, options.max_message_bytes, options.seed), self.server)
         self.health = health.HealthServicer()
@@ -160,13 +161,16 @@ class ReplayServer:
         reflection.enable_server_reflection(
             (SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)
         address = f"{options.host}:{options.port}"
-        if options.tls_cert:
-            credentials = grpc.ssl_server_credentials([(options.tls_key, options.tls_cert)])
-            self.port = self.server.add_secure_port(address, credentials)
-        else:
-            self.port = self.server.add_insecure_port(address)
+        try:
+            if options.tls_cert:
+                credentials = grpc.ssl_server_credentials([(options.tls_key, options.tls_cert)])
+                self.port = self.server.add_secure_port(address, credentials)
+            else:
+                self.port = self.server.add_insecure_port(address)
+        except RuntimeError:
+            self.port = 0
         if self.port == 0:
-            raise OSError(f"port: cannot bind {address}")
+            raise OSError(f"port: cannot bind {address} (in use, or not an address of this host)")
         self.server.start()
         for name in ("", SERVICE):
             self.health.set(name, health_pb2.HealthCheckResponse.SERVING)

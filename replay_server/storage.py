@@ -1,5 +1,6 @@
 """The data dir: one file per episode, a write-ahead journal, and snapshots.
 
+    DIR/LOCK                held (flock) by the one server using the dir
     DIR/config.json         the settings the stored state depends on (checked on restart)
     DIR/snapshot.json       the full index at some point, naming the first journal after it
     DIR/journal-NNNNNN.log  one framed record per committed insert, replayed after the snapshot
@@ -12,6 +13,7 @@ not name (a half-written file, an uncommitted stream, an evicted episode whose
 deletion a crash interrupted) is deleted when the dir is opened, never loaded.
 """
 
+import fcntl
 import json
 import os
 import struct
@@ -157,6 +159,11 @@ class DataDir:
         self.snapshot_path = self.root / "snapshot.json"
         for d in (self.root, self.episodes, self.incoming):
             d.mkdir(parents=True, exist_ok=True)
+        self._lock = open(self.root / "LOCK", "w")
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ValueError(f"data_dir: {self.root} is in use by another replay server") from None
         for stale in self.incoming.iterdir():
             stale.unlink()
 

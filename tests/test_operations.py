@@ -51,6 +51,15 @@ def test_a_data_dir_refuses_settings_it_was_not_created_with(tmp_path, start_ser
     assert result.returncode == 2 and "--admission" in result.stderr and "reservoir" in result.stderr
 
 
+def test_a_busy_port_or_data_dir_is_refused_by_name(start_server, tmp_path):
+    server = start_server(capacity=100)
+    port = server.address.rsplit(":", 1)[1]
+    result = run_cli("--port", port, "--data-dir", str(tmp_path / "other"), "--capacity-steps", "100")
+    assert result.returncode == 2 and "--port" in result.stderr, result.stderr
+    result = run_cli("--port", "0", "--data-dir", str(server.data_dir), "--capacity-steps", "100")
+    assert result.returncode == 2 and "--data-dir" in result.stderr and "in use" in result.stderr
+
+
 def test_cdreamer_runs_the_server_and_stubs_are_current(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "cdreamer", "replay-server", "--port", "0",
                              "--data-dir", str(tmp_path), "--capacity-steps", "10"],
