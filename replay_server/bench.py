@@ -125,6 +125,7 @@ def fill(address: str, kind: str) -> None:
 
 
 def measure_sample(address: str, duration: float) -> dict:
+    os.sync()  # else the kernel's write-back of the no-fsync inserts competes for the 2 cores
     with ReplayClient(address, max_message_bytes=MESSAGE_LIMIT) as client:
         stored = client.info()["num_episodes"]
         with client.sample(BATCH, LENGTH, prefetch=4) as batches:

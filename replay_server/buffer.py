@@ -207,8 +207,8 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int, length: int, rng: np.random.Generator,
                deadline: float | None = None, is_active: Callable[[], bool] = lambda: True
-               ) -> dict[str, np.ndarray]:
-        """One batch: every field [B, L, ...] plus `valid` [B, L]."""
+               ) -> "SampledRows":
+        """Chooses one batch's sequences; read them with the returned `SampledRows`."""
         if batch_size <= 0:
             raise InvalidArgument(f"batch_size: must be positive, got {batch_size}")
         if length <= 0:
@@ -220,26 +220,12 @@ class ReplayBuffer:
             catalog, draw = self._draw()
             positions = draw(rng, batch_size)
             ids, steps = catalog.ids[positions], catalog.steps[positions]
+            # Opened under the lock: an eviction may unlink the file, but an open fd still reads.
             fds = [os.open(self.dir.episode_path(i), os.O_RDONLY) for i in ids]
-            signature = self.signature
             self.counters.update(steps_sampled=batch_size * length, batches_sampled=1)
         starts = start_positions(rng, steps, length)
-        batch = {name: np.empty((batch_size, length, *spec.shape), spec.dtype)
-                 for name, spec in signature.items()}
-        valid = np.zeros((batch_size, length), bool)
-        try:
-            for row, (fd, start, total) in enumerate(zip(fds, starts, steps)):
-                n = min(length, int(total))
-                read_rows(fd, self._layout(int(total)), signature, int(start),
-                          {name: batch[name][row, :n] for name in signature})
-                for name in signature:
-                    batch[name][row, n:] = 0
-                valid[row, :n] = True
-        finally:
-            for fd in fds:
-                os.close(fd)
-        batch[VALID_FIELD] = valid
-        return batch
+        layouts = [self._layout(int(n)) for n in steps]
+        return SampledRows(self.signature, length, fds, layouts, starts.tolist(), steps.tolist())
 
     def _wait_until_allowed(self, deadline, is_active) -> None:
         if not self.limiter.enabled and not self.index.entries:
@@ -320,6 +306,46 @@ class ReplayBuffer:
         self.journal.close()
 
 
+@dataclass
+class SampledRows:
+    """The sequences of one batch, read on demand straight into the caller's memory."""
+
+    signature: Signature
+    length: int
+    fds: list[int]
+    layouts: list[EpisodeLayout]
+    starts: list[int]
+    steps: list[int]
+
+    def specs(self) -> dict[str, tuple[str, tuple[int, ...]]]:
+        """Each output field's dtype and [L, ...] shape, `valid` included."""
+        specs = {n: (s.dtype, (self.length, *s.shape)) for n, s in self.signature.items()}
+        return {**specs, VALID_FIELD: ("bool", (self.length,))}
+
+    def read(self, first: int, out: dict[str, np.ndarray]) -> None:
+        """Fills out[name][i] ([L, ...]) with row first + i; zero padding past an episode's end."""
+        for i in range(len(out[VALID_FIELD])):
+            row = first + i
+            n = min(self.length, self.steps[row])
+            read_rows(self.fds[row], self.layouts[row], self.signature, self.starts[row],
+                      {name: out[name][i, :n] for name in self.signature})
+            for name in self.signature:
+                out[name][i, n:] = 0
+            out[VALID_FIELD][i, :n] = True
+            out[VALID_FIELD][i, n:] = False
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The whole batch as new arrays [B, L, ...]."""
+        out = {n: np.empty((len(self.fds), *shape), dtype) for n, (dtype, shape) in self.specs().items()}
+        self.read(0, out)
+        return out
+
+    def close(self) -> None:
+        for fd in self.fds:
+            os.close(fd)
+        self.fds = []
+
+
 class InsertStream:
     """The episodes of one InsertEpisodes call, staged in incoming/ until `commit`."""
 
@@ -347,7 +373,7 @@ class InsertStream:
                       ret=float(np.sum(reward, dtype=np.float64)) if reward is not None else 0.0,
                       embedding=embedder(fields[config.coverage_field]) if embedder else None)
         path = self.buffer.dir.incoming / f"{uuid.uuid4().hex}.tmp"
-        write_episode(path, fields, signature, steps, fsync=False)
+        write_episode(path, fields, signature, steps, fsync=config.fsync)
         self.signature = signature
         self.staged.append(StagedEpisode(path, entry))
 
@@ -355,10 +381,6 @@ class InsertStream:
         """(episodes received, episodes of them still stored); durable when it returns."""
         if not self.staged:
             return 0, 0
-        if self.buffer.config.fsync:
-            for item in self.staged:
-                with open(item.path, "rb+") as f:
-                    os.fsync(f.fileno())
         return len(self.staged), self.buffer._commit(self.staged, self.signature)
 
     def discard(self) -> None:

@@ -17,8 +17,10 @@ import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from replay_server import wire
 from replay_server.proto import replay_pb2, replay_pb2_grpc
-from replay_server.tensors import FieldSpec, to_array, to_tensor
+from replay_server.tensors import FieldSpec
+
 
 REQUEST_BYTES = 1 << 20  # episodes are packed into insert messages of about this size
 _SCALAR_INFO = ("num_episodes", "num_steps", "capacity_steps", "admission", "sampling",
@@ -45,6 +47,14 @@ class ReplayClient:
         else:
             self._channel = grpc.insecure_channel(address, options)
         self._stub = replay_pb2_grpc.ReplayServiceStub(self._channel)
+        # The bulk RPCs bypass protobuf (de)serialisation: wire.py encodes and decodes them.
+        self._insert_rpc = self._channel.stream_unary(
+            f"/{wire.SERVICE}/InsertEpisodes", request_serializer=None,
+            response_deserializer=replay_pb2.InsertEpisodesResponse.FromString)
+        self._sample_rpc = self._channel.unary_stream(
+            f"/{wire.SERVICE}/SampleSequences",
+            request_serializer=replay_pb2.SampleSequencesRequest.SerializeToString,
+            response_deserializer=None)
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
         self.address = address
         self.retries = retries
@@ -86,12 +96,10 @@ class ReplayClient:
         if not len(metadata) == len(scores) == len(episodes):
             raise ValueError(f"metadata ({len(metadata)}) and scores ({len(scores)}) need one "
                              f"entry per episode ({len(episodes)})")
-        messages = [replay_pb2.Episode(fields={k: to_tensor(np.asarray(v)) for k, v in ep.items()},
-                                       metadata=meta, score=score)
-                    for ep, meta, score in zip(episodes, metadata, scores)]
         # A retry needs a fresh request stream, so the call is rebuilt on each attempt.
-        response = self._call(lambda **kw: self._stub.InsertEpisodes(_pack(messages), **kw),
-                              timeout=timeout)
+        response = self._call(
+            lambda **kw: self._insert_rpc(_requests(episodes, metadata, scores), **kw),
+            timeout=timeout)
         return InsertResult(response.episodes_received, response.episodes_admitted)
 
     def sample(self, batch_size: int, sequence_length: int, num_batches: int = 0,
@@ -124,18 +132,19 @@ class ReplayClient:
         self.close()
 
 
-def _pack(messages: list) -> Iterator[replay_pb2.InsertEpisodesRequest]:
-    """Groups episodes into requests of about REQUEST_BYTES (a large episode goes alone)."""
+def _requests(episodes, metadata, scores) -> Iterator[bytes]:
+    """Encodes lazily, so encoding overlaps sending; episodes are grouped into requests of
+    about REQUEST_BYTES (a large episode goes alone)."""
     group, size = [], 0
-    for message in messages:
-        nbytes = message.ByteSize()
+    for fields, meta, score in zip(episodes, metadata, scores):
+        nbytes = sum(np.asarray(a).nbytes for a in fields.values())
         if group and size + nbytes > REQUEST_BYTES:
-            yield replay_pb2.InsertEpisodesRequest(episodes=group)
+            yield wire.encode_insert_request(group)
             group, size = [], 0
-        group.append(message)
+        group.append(wire.encode_episode({k: np.asarray(v) for k, v in fields.items()}, meta, score))
         size += nbytes
     if group:
-        yield replay_pb2.InsertEpisodesRequest(episodes=group)
+        yield wire.encode_insert_request(group)
 
 
 class BatchIterator:
@@ -164,8 +173,7 @@ class BatchIterator:
                 request = replay_pb2.SampleSequencesRequest()
                 request.CopyFrom(self._request)
                 request.num_batches = remaining
-                self._stream = self._client._stub.SampleSequences(
-                    request, metadata=self._client._metadata)
+                self._stream = self._client._sample_rpc(request, metadata=self._client._metadata)
                 try:
                     for batch in self._batches(self._stream):
                         self._put(batch)
@@ -184,17 +192,17 @@ class BatchIterator:
 
     def _batches(self, stream) -> Iterator[dict[str, np.ndarray]]:
         batch = None
-        for message in stream:
-            chunk = {name: to_array(t, name) for name, t in message.fields.items()}
-            if message.row_start == 0 and message.last_chunk:
+        for data in stream:
+            chunk, _, row_start, last_chunk = wire.decode_sample_response(data)
+            if row_start == 0 and last_chunk:
                 yield chunk  # the whole batch in one message: read-only views, no copy
                 continue
-            if message.row_start == 0:
+            if row_start == 0:
                 batch = {name: np.empty((self._request.batch_size, *a.shape[1:]), a.dtype)
                          for name, a in chunk.items()}
             for name, array in chunk.items():
-                batch[name][message.row_start: message.row_start + len(array)] = array
-            if message.last_chunk:
+                batch[name][row_start: row_start + len(array)] = array
+            if last_chunk:
                 yield batch
 
     def _put(self, item) -> None:

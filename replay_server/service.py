@@ -11,12 +11,12 @@ import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from replay_server.buffer import ReplayBuffer
+from replay_server import wire
+from replay_server.buffer import ReplayBuffer, SampledRows
 from replay_server.errors import InvalidArgument, ReplayError, ResourceExhausted
 from replay_server.proto import replay_pb2, replay_pb2_grpc
-from replay_server.tensors import to_array, to_tensor
+from replay_server.tensors import to_array
 
-SERVICE = replay_pb2.DESCRIPTOR.services_by_name["ReplayService"].full_name
 DEFAULT_CHUNK_BYTES = 1 << 20
 
 
@@ -28,14 +28,15 @@ class ReplayServicer(replay_pb2_grpc.ReplayServiceServicer):
         self._seed = seed
 
     def InsertEpisodes(self, request_iterator, context):
+        """Requests arrive as raw bytes (see wire.py) and are decoded into zero-copy views."""
         try:
             stream = self.buffer.insert_stream()
         except ReplayError as e:
             context.abort(e.code, str(e))
         try:
             number = 0
-            for request in request_iterator:
-                for episode in request.episodes:
+            for data in request_iterator:
+                for episode in wire.decode_insert_request(data):
                     where = f"episodes[{number}]"
                     fields = {name: to_array(t, f"{where}.fields['{name}']")
                               for name, t in episode.fields.items()}
@@ -71,9 +72,12 @@ class ReplayServicer(replay_pb2_grpc.ReplayServiceServicer):
                     f"sequence_length: one sequence of {request.sequence_length} steps is "
                     f"{row_bytes} bytes, over the {limit}-byte message limit")
             deadline = _deadline(request.timeout_seconds, context)
-            batch = self.buffer.sample(request.batch_size, request.sequence_length, rng,
-                                       deadline, context.is_active)
-            yield from _chunks(batch, batch_index, limit)
+            rows = self.buffer.sample(request.batch_size, request.sequence_length, rng,
+                                      deadline, context.is_active)
+            try:
+                yield from _chunks(rows, batch_index, limit, row_bytes)
+            finally:
+                rows.close()
 
     def GetInfo(self, request, context):
         info = self.buffer.info(request.group_by)
@@ -91,15 +95,35 @@ def _deadline(timeout_seconds: float, context) -> float | None:
     return time.monotonic() + min(candidates) if candidates else None
 
 
-def _chunks(batch: dict[str, np.ndarray], batch_index: int, limit: int):
-    """Splits a batch by rows into messages of at most about `limit` bytes."""
-    batch_size = len(batch["valid"])
-    rows = max(1, limit // sum(a[0].nbytes for a in batch.values()))
-    for start in range(0, batch_size, rows):
-        stop = min(start + rows, batch_size)
-        yield replay_pb2.SampleSequencesResponse(
-            fields={name: to_tensor(a[start:stop]) for name, a in batch.items()},
-            batch_index=batch_index, row_start=start, last_chunk=stop == batch_size)
+def _chunks(rows: SampledRows, batch_index: int, limit: int, row_bytes: int):
+    """Encodes a batch as messages of at most about `limit` bytes, split by rows."""
+    batch_size = len(rows.fds)
+    per_message = max(1, limit // row_bytes)
+    specs = rows.specs()
+    for start in range(0, batch_size, per_message):
+        stop = min(start + per_message, batch_size)
+        yield wire.encode_sample_chunk(specs, stop - start, lambda out: rows.read(start, out),
+                                       batch_index, start, stop == batch_size)
+
+
+def _handlers(servicer: ReplayServicer) -> grpc.GenericRpcHandler:
+    """The service's handlers; the two bulk messages skip protobuf (de)serialisation."""
+    methods = {
+        "InsertEpisodes": grpc.stream_unary_rpc_method_handler(
+            servicer.InsertEpisodes, request_deserializer=None,
+            response_serializer=replay_pb2.InsertEpisodesResponse.SerializeToString),
+        "SampleSequences": grpc.unary_stream_rpc_method_handler(
+            servicer.SampleSequences,
+            request_deserializer=replay_pb2.SampleSequencesRequest.FromString,
+            response_serializer=None),
+        "GetInfo": grpc.unary_unary_rpc_method_handler(
+            servicer.GetInfo, request_deserializer=replay_pb2.GetInfoRequest.FromString,
+            response_serializer=replay_pb2.GetInfoResponse.SerializeToString),
+        "Checkpoint": grpc.unary_unary_rpc_method_handler(
+            servicer.Checkpoint, request_deserializer=replay_pb2.CheckpointRequest.FromString,
+            response_serializer=replay_pb2.CheckpointResponse.SerializeToString),
+    }
+    return grpc.method_handlers_generic_handler(wire.SERVICE, methods)
 
 
 class BearerTokenInterceptor(grpc.ServerInterceptor):
@@ -154,12 +178,12 @@ class ReplayServer:
         interceptors = [BearerTokenInterceptor(options.auth_token)] if options.auth_token else []
         self.server = grpc.server(futures.ThreadPoolExecutor(options.workers),
                                   options=channel_options, interceptors=interceptors)
-        replay_pb2_grpc.add_ReplayServiceServicer_to_server(
-            ReplayServicer(buffer, options.max_message_bytes, options.seed), self.server)
+        self.server.add_generic_rpc_handlers(
+            (_handlers(ReplayServicer(buffer, options.max_message_bytes, options.seed)),))
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         reflection.enable_server_reflection(
-            (SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)
+            (wire.SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)
         address = f"{options.host}:{options.port}"
         try:
             if options.tls_cert:
@@ -172,7 +196,7 @@ class ReplayServer:
         if self.port == 0:
             raise OSError(f"port: cannot bind {address} (in use, or not an address of this host)")
         self.server.start()
-        for name in ("", SERVICE):
+        for name in ("", wire.SERVICE):
             self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
 
     def stop(self, grace: float) -> None:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from replay_server.tensors import FieldSpec, Signature, wire_dtype
+from replay_server.tensors import FieldSpec, Signature, raw_bytes, wire_dtype
 
 EPISODE_MAGIC = b"CDEPIS01"
 EPISODE_TRAILER = b"CDEPEND1"
@@ -49,26 +49,33 @@ class EpisodeLayout:
         self.header = json.dumps({"steps": steps, "signature": signature_json(signature)}).encode()
         offset = _align(len(EPISODE_MAGIC) + 4 + len(self.header))
         self.offsets = {}
-        for name, spec in signature.items():
+        self.row_bytes = {name: spec.row_bytes() for name, spec in signature.items()}
+        for name in signature:
             self.offsets[name] = offset
-            offset = _align(offset + steps * spec.row_bytes())
+            offset = _align(offset + steps * self.row_bytes[name])
         self.trailer_offset = offset
         self.size = offset + len(EPISODE_TRAILER)
 
 
 def write_episode(path: Path, fields: dict[str, np.ndarray], signature: Signature, steps: int,
                   fsync: bool) -> None:
+    """One writev of header, fields and trailer; fdatasync'd when `fsync`."""
     layout = EpisodeLayout(signature, steps)
-    with open(path, "wb") as f:
-        f.write(EPISODE_MAGIC + struct.pack("<I", len(layout.header)) + layout.header)
-        for name, spec in signature.items():
-            f.seek(layout.offsets[name])
-            f.write(memoryview(np.ascontiguousarray(fields[name], wire_dtype(spec.dtype))).cast("B"))
-        f.seek(layout.trailer_offset)
-        f.write(EPISODE_TRAILER)
+    head = EPISODE_MAGIC + struct.pack("<I", len(layout.header)) + layout.header
+    parts, pos = [head], len(head)
+    for name, spec in signature.items():
+        data = raw_bytes(np.ascontiguousarray(fields[name], wire_dtype(spec.dtype)))
+        parts += [bytes(layout.offsets[name] - pos), data]
+        pos = layout.offsets[name] + len(data)
+    parts += [bytes(layout.trailer_offset - pos), EPISODE_TRAILER]
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    try:
+        if os.writev(fd, parts) != layout.size:
+            raise OSError(f"short write of {path}")
         if fsync:
-            f.flush()
-            os.fsync(f.fileno())
+            os.fdatasync(fd)
+    finally:
+        os.close(fd)
 
 
 def episode_file_ok(path: Path, layout: EpisodeLayout) -> bool:
@@ -87,9 +94,9 @@ def episode_file_ok(path: Path, layout: EpisodeLayout) -> bool:
 def read_rows(fd: int, layout: EpisodeLayout, signature: Signature, start: int,
               out: dict[str, np.ndarray]) -> None:
     """Reads steps [start, start + len(out[name])) of every field straight into `out`."""
-    for name, spec in signature.items():
-        view = memoryview(out[name]).cast("B")
-        offset = layout.offsets[name] + start * spec.row_bytes()
+    for name in signature:
+        view = raw_bytes(out[name])
+        offset = layout.offsets[name] + start * layout.row_bytes[name]
         if os.preadv(fd, [view], offset) != len(view):
             raise OSError(f"short read of field {name!r}")
 
@@ -143,7 +150,7 @@ class Journal:
         self._file.write(FRAME.pack(len(payload), zlib.crc32(payload)) + payload)
         self._file.flush()
         if fsync:
-            os.fsync(self._file.fileno())
+            os.fdatasync(self._file.fileno())
         self.num_records += 1
 
     def close(self) -> None:

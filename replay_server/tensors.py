@@ -34,6 +34,11 @@ def wire_dtype(name: str) -> np.dtype:
     return np.dtype(name).newbyteorder("<")
 
 
+def raw_bytes(array: np.ndarray) -> memoryview:
+    """The bytes of a C-contiguous array, without a copy (also for shapes with a zero in them)."""
+    return memoryview(array.reshape(-1).view(np.uint8))
+
+
 def to_array(tensor: replay_pb2.Tensor, where: str) -> np.ndarray:
     """A read-only view of the tensor's bytes (no copy), after checking dtype and length."""
     if tensor.dtype not in DTYPES:

@@ -133,3 +133,16 @@ def test_a_message_over_the_limit_is_resource_exhausted(seeded_server):
         stub.InsertEpisodes(iter([replay_pb2.InsertEpisodesRequest(episodes=[big])]))
     assert error.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
     assert stored(client) == before
+
+
+def test_malformed_protobuf_is_invalid_argument(seeded_server):
+    server, client, _ = seeded_server
+    before = stored(client)
+    channel = grpc.insecure_channel(server.address)
+    insert = channel.stream_unary("/replay.v1.ReplayService/InsertEpisodes")  # raw bytes
+    with pytest.raises(grpc.RpcError) as error:
+        insert(iter([b"\x0a\x05ab"]))
+    assert error.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "malformed protobuf" in error.value.details()
+    assert stored(client) == before
+    channel.close()

@@ -1,0 +1,240 @@
+"""Hand-written protobuf wire codec for the two bulk messages, on the byte-exact contract.
+
+Why not the protobuf library here: for a 1.2 MB pixel episode the library
+copies the tensor bytes four times on the way out (tobytes, message
+construction, ByteSize, nesting) and once more per `.data` read on the way in;
+for 12.6 MB batches that was most of the cost (docs/bench). This module
+encodes straight from numpy memory into one buffer and decodes into zero-copy
+numpy views over the received bytes. Everything else (requests, GetInfo,
+Checkpoint) uses the generated classes, and a test checks both directions
+against the library, including field orders, unknown fields and unpacked
+shapes that other encoders may produce.
+
+Messages handled (see protos/replay/v1/replay.proto):
+    InsertEpisodesRequest   encode (client), decode (server)
+    SampleSequencesResponse encode (server), decode (client)
+"""
+
+import struct
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from replay_server.errors import InvalidArgument
+from replay_server.proto import replay_pb2
+from replay_server.tensors import DTYPES, raw_bytes, wire_dtype
+
+SERVICE = replay_pb2.DESCRIPTOR.services_by_name["ReplayService"].full_name
+
+VARINT, FIXED64, LENGTH, FIXED32 = 0, 1, 2, 5
+_DOUBLE = struct.Struct("<d")
+
+
+def _varint(value: int) -> bytes:
+    value &= (1 << 64) - 1  # negative int64s are ten-byte two's complement
+    out = bytearray()
+    while value > 0x7F:
+        out.append((value & 0x7F) | 0x80)
+        value >>= 7
+    out.append(value)
+    return bytes(out)
+
+
+def _key(field: int, wire_type: int) -> bytes:
+    return _varint(field << 3 | wire_type)
+
+
+def _length_prefixed(field: int, size: int) -> bytes:
+    return _key(field, LENGTH) + _varint(size)
+
+
+def _string(field: int, text: str) -> bytes:
+    data = text.encode()
+    return _length_prefixed(field, len(data)) + data
+
+
+# ----- decoding
+
+def _read_varint(buf: memoryview, pos: int) -> tuple[int, int]:
+    result = shift = 0
+    while True:
+        if pos >= len(buf) or shift > 63:
+            raise InvalidArgument("request: malformed protobuf (truncated varint)")
+        byte = buf[pos]
+        pos += 1
+        result |= (byte & 0x7F) << shift
+        if byte < 0x80:
+            return result, pos
+        shift += 7
+
+
+def _fields(buf: memoryview) -> Iterator[tuple[int, int, object]]:
+    """(field number, wire type, value): an int for varints, a memoryview otherwise."""
+    pos = 0
+    while pos < len(buf):
+        key, pos = _read_varint(buf, pos)
+        field, wire_type = key >> 3, key & 7
+        if wire_type == VARINT:
+            value, pos = _read_varint(buf, pos)
+        elif wire_type in (FIXED64, FIXED32, LENGTH):
+            if wire_type == LENGTH:
+                size, pos = _read_varint(buf, pos)
+            else:
+                size = 8 if wire_type == FIXED64 else 4
+            if pos + size > len(buf):
+                raise InvalidArgument("request: malformed protobuf (truncated field)")
+            value, pos = buf[pos:pos + size], pos + size
+        else:
+            raise InvalidArgument(f"request: malformed protobuf (wire type {wire_type})")
+        yield field, wire_type, value
+
+
+def _signed(value: int) -> int:
+    return value - (1 << 64) if value >= 1 << 63 else value
+
+
+@dataclass
+class TensorView:
+    """A Tensor whose data is a view into the received bytes (duck-types replay_pb2.Tensor)."""
+    dtype: str = ""
+    shape: tuple[int, ...] = ()
+    data: memoryview = memoryview(b"")
+
+
+@dataclass
+class EpisodeView:
+    fields: dict[str, TensorView]
+    metadata: dict[str, str]
+    score: float
+
+
+def _tensor(buf: memoryview) -> TensorView:
+    tensor, shape = TensorView(), []
+    for field, wire_type, value in _fields(buf):
+        if field == 1 and wire_type == LENGTH:
+            tensor.dtype = bytes(value).decode(errors="replace")
+        elif field == 2 and wire_type == LENGTH:  # packed
+            pos = 0
+            while pos < len(value):
+                dim, pos = _read_varint(value, pos)
+                shape.append(_signed(dim))
+        elif field == 2 and wire_type == VARINT:
+            shape.append(_signed(value))
+        elif field == 3 and wire_type == LENGTH:
+            tensor.data = value
+    tensor.shape = tuple(shape)
+    return tensor
+
+
+def _map_entry(buf: memoryview, parse_value: Callable) -> tuple[str, object]:
+    key, value = "", parse_value(memoryview(b""))
+    for field, wire_type, item in _fields(buf):
+        if field == 1 and wire_type == LENGTH:
+            key = bytes(item).decode(errors="replace")
+        elif field == 2 and wire_type == LENGTH:
+            value = parse_value(item)
+    return key, value
+
+
+def _text(buf: memoryview) -> str:
+    return bytes(buf).decode(errors="replace")
+
+
+def _episode(buf: memoryview) -> EpisodeView:
+    episode = EpisodeView({}, {}, 0.0)
+    for field, wire_type, value in _fields(buf):
+        if field == 1 and wire_type == LENGTH:
+            name, tensor = _map_entry(value, _tensor)
+            episode.fields[name] = tensor
+        elif field == 2 and wire_type == LENGTH:
+            name, text = _map_entry(value, _text)
+            episode.metadata[name] = text
+        elif field == 3 and wire_type == FIXED64:
+            episode.score = _DOUBLE.unpack(value)[0]
+    return episode
+
+
+def decode_insert_request(data: bytes) -> list[EpisodeView]:
+    return [_episode(value) for field, wire_type, value in _fields(memoryview(data))
+            if field == 1 and wire_type == LENGTH]
+
+
+def decode_sample_response(data: bytes) -> tuple[dict[str, np.ndarray], int, int, bool]:
+    """(fields as read-only views, batch_index, row_start, last_chunk)."""
+    fields, batch_index, row_start, last_chunk = {}, 0, 0, False
+    for field, wire_type, value in _fields(memoryview(data)):
+        if field == 1 and wire_type == LENGTH:
+            name, tensor = _map_entry(value, _tensor)
+            if tensor.dtype not in DTYPES:
+                raise ValueError(f"response field {name!r}: unknown dtype {tensor.dtype!r}")
+            fields[name] = np.frombuffer(tensor.data, wire_dtype(tensor.dtype)).reshape(tensor.shape)
+        elif field == 2 and wire_type == VARINT:
+            batch_index = _signed(value)
+        elif field == 3 and wire_type == VARINT:
+            row_start = _signed(value)
+        elif field == 4 and wire_type == VARINT:
+            last_chunk = bool(value)
+    return fields, batch_index, row_start, last_chunk
+
+
+# ----- encoding
+
+def _tensor_header(dtype: str, shape: tuple[int, ...], nbytes: int) -> bytes:
+    dims = b"".join(_varint(d) for d in shape)
+    body = _string(1, dtype) + (_length_prefixed(2, len(dims)) + dims if dims else b"")
+    return body + _length_prefixed(3, nbytes) if nbytes else body
+
+
+def _field_entry_header(name: str, dtype: str, shape: tuple[int, ...], nbytes: int) -> bytes:
+    """Map entry (key, Tensor) up to where the tensor's data bytes begin."""
+    tensor = _tensor_header(dtype, shape, nbytes)
+    entry = _string(1, name) + _length_prefixed(2, len(tensor) + nbytes) + tensor
+    return _length_prefixed(1, len(entry) + nbytes) + entry
+
+
+def encode_episode(fields: Mapping[str, np.ndarray], metadata: Mapping[str, str],
+                   score: float) -> list:
+    """An Episode's bytes as a list of parts (bytes and array memory), without copying data."""
+    parts = []
+    for name, array in fields.items():
+        array = np.ascontiguousarray(array, wire_dtype(array.dtype.name))
+        parts += [_field_entry_header(name, array.dtype.name, array.shape, array.nbytes),
+                  raw_bytes(array)]
+    for name, text in metadata.items():
+        entry = _string(1, name) + _string(2, text)
+        parts.append(_length_prefixed(2, len(entry)) + entry)
+    if score:
+        parts.append(_key(3, FIXED64) + _DOUBLE.pack(score))
+    return parts
+
+
+def encode_insert_request(episodes: list[list]) -> bytes:
+    """One InsertEpisodesRequest from encode_episode parts: a single copy of the data."""
+    parts = []
+    for episode in episodes:
+        parts += [_length_prefixed(1, sum(len(p) for p in episode)), *episode]
+    return b"".join(parts)
+
+
+def encode_sample_chunk(specs: Mapping[str, tuple[str, tuple[int, ...]]], rows: int,
+                        fill: Callable[[dict[str, np.ndarray]], None], batch_index: int,
+                        row_start: int, last_chunk: bool) -> bytes:
+    """A SampleSequencesResponse whose field arrays [rows, *shape] `fill` writes in place."""
+    headers, sizes = {}, {}
+    for name, (dtype, shape) in specs.items():
+        sizes[name] = rows * int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+        headers[name] = _field_entry_header(name, dtype, (rows, *shape), sizes[name])
+    trailer = (_key(2, VARINT) + _varint(batch_index) + _key(3, VARINT) + _varint(row_start)
+               + (_key(4, VARINT) + b"\x01" if last_chunk else b""))
+    total = sum(len(h) + sizes[n] for n, h in headers.items()) + len(trailer)
+    buffer = np.empty(total, np.uint8)
+    views, pos = {}, 0
+    for name, (dtype, shape) in specs.items():
+        buffer[pos:pos + len(headers[name])] = np.frombuffer(headers[name], np.uint8)
+        pos += len(headers[name])
+        views[name] = buffer[pos:pos + sizes[name]].view(wire_dtype(dtype)).reshape(rows, *shape)
+        pos += sizes[name]
+    buffer[pos:] = np.frombuffer(trailer, np.uint8)
+    fill(views)
+    return buffer.tobytes()
