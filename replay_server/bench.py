@@ -199,6 +199,32 @@ def measure_raw(duration: float) -> dict:
             "client_to_server_one_message_per_call_MBps": per_call}
 
 
+# ----- the disk: the other limit of a durable insert
+
+def measure_disk(duration: float, fsync: bool) -> float:
+    """MB/s of writing 1.2 MB pixel-episode files as the server does (writev, optional
+    fdatasync, rename), keeping CAPACITY of them, in a temp dir like the server's."""
+    payload = os.urandom(nbytes(make_episode("pixel", np.random.default_rng(0))))
+    data_dir = Path(tempfile.mkdtemp(prefix="replay-bench-disk-"))
+    keep = CAPACITY["pixel"] // T
+    try:
+        written, start = 0, time.monotonic()
+        while time.monotonic() < start + duration:
+            path = data_dir / f"{written}.tmp"
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+            os.writev(fd, [payload])
+            if fsync:
+                os.fdatasync(fd)
+            os.close(fd)
+            os.rename(path, data_dir / f"{written}.ep")
+            if written >= keep:
+                (data_dir / f"{written - keep}.ep").unlink()
+            written += 1
+        return written * len(payload) / (time.monotonic() - start) / MB
+    finally:
+        shutil.rmtree(data_dir, ignore_errors=True)
+
+
 # ----- admission, in process
 
 def measure_admission(kind: str, episodes: int, stored: int = 2000) -> dict:
@@ -232,8 +258,8 @@ def measure_admission(kind: str, episodes: int, stored: int = 2000) -> dict:
 
 def run(quick: bool) -> dict:
     duration = 1.0 if quick else 6.0
-    per_calls = {"pixel": (1, 8), "symbolic": (1,)}
-    steps = 2 * sum(2 * len(p) + 1 for p in per_calls.values()) + 2 + 2  # + raw, admission
+    per_calls = {"pixel": (1, 8, 32), "symbolic": (1,)}
+    steps = 2 * sum(2 * len(p) + 1 for p in per_calls.values()) + 2 + 2 + 1  # raw, adm., disk
     report = {"insert": [], "sample": [], "raw_runs": []}
     with tqdm(total=steps, desc="bench", file=sys.stderr) as bar:
         bar.set_postfix_str("raw grpc")
@@ -259,6 +285,10 @@ def run(quick: bool) -> dict:
             report.setdefault("admission", {})[kind] = measure_admission(
                 kind, episodes=10 if quick else (60 if kind == "pixel" else 500))
             bar.update()
+        bar.set_postfix_str("raw disk")
+        report["disk"] = {"write_MBps": measure_disk(duration, fsync=False),
+                          "write_fdatasync_MBps": measure_disk(duration, fsync=True)}
+        bar.update()
         bar.set_postfix_str("raw grpc")
         report["raw_runs"].append(measure_raw(duration))
         bar.update()
@@ -278,11 +308,17 @@ def run(quick: bool) -> dict:
 
 
 def ratios(report: dict) -> list[dict]:
-    raw = report["raw"]
-    rows = [{"case": f"insert pixel {'fsync' if r['fsync'] else 'no-fsync'} "
-                     f"x{r['writers']} b{r['episodes_per_call']}",
-             "ratio": r["MBps"] / raw["client_to_server_MBps"]}
-            for r in report["insert"] if r["kind"] == "pixel"]
+    """Each pixel figure against raw gRPC streaming; fsync'd inserts also against the lower of
+    that and the disk's own fdatasync'd write rate (the limit a durable insert cannot pass)."""
+    raw, disk = report["raw"], report["disk"]
+    rows = []
+    for r in (r for r in report["insert"] if r["kind"] == "pixel"):
+        case = f"insert pixel {'fsync' if r['fsync'] else 'no-fsync'} x{r['writers']} " \
+               f"b{r['episodes_per_call']}"
+        rows.append({"case": case, "ratio": r["MBps"] / raw["client_to_server_MBps"]})
+        if r["fsync"]:
+            limit = min(raw["client_to_server_MBps"], disk["write_fdatasync_MBps"])
+            rows.append({"case": case + " vs disk", "ratio": r["MBps"] / limit})
     rows += [{"case": "sample pixel 16x64", "ratio": r["MBps"] / raw["server_to_client_MBps"]}
              for r in report["sample"] if r["kind"] == "pixel"]
     for row in rows:
@@ -311,6 +347,9 @@ def render(report: dict) -> str:
               [[r["kind"], "on" if r["fsync"] else "off", r["writers"], r["episodes_per_call"],
                 r["episodes_per_s"], r["MBps"], r["p50_ms"], r["p99_ms"]]
                for r in report["insert"]]),
+        table("raw disk, 1.2 MB files as the server writes them", ["mode", "MB/s"],
+              [["writev", report["disk"]["write_MBps"]],
+               ["writev + fdatasync", report["disk"]["write_fdatasync_MBps"]]]),
         table(f"sample {BATCH}x{LENGTH}, prefetch 4", ["kind", "batches/s", "MB/s", "MB/batch"],
               [[r["kind"], r["batches_per_s"], r["MBps"], r["batch_MB"]]
                for r in report["sample"]]),

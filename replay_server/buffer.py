@@ -324,15 +324,17 @@ class SampledRows:
 
     def read(self, first: int, out: dict[str, np.ndarray]) -> None:
         """Fills out[name][i] ([L, ...]) with row first + i; zero padding past an episode's end."""
-        for i in range(len(out[VALID_FIELD])):
+        valid = out[VALID_FIELD]
+        for i in range(len(valid)):
             row = first + i
             n = min(self.length, self.steps[row])
-            read_rows(self.fds[row], self.layouts[row], self.signature, self.starts[row],
+            read_rows(self.fds[row], self.layouts[row], self.starts[row],
                       {name: out[name][i, :n] for name in self.signature})
-            for name in self.signature:
-                out[name][i, n:] = 0
-            out[VALID_FIELD][i, :n] = True
-            out[VALID_FIELD][i, n:] = False
+            if n < self.length:
+                for name in self.signature:
+                    out[name][i, n:] = 0
+            valid[i, :n] = True
+            valid[i, n:] = False
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The whole batch as new arrays [B, L, ...]."""
@@ -373,7 +375,8 @@ class InsertStream:
                       ret=float(np.sum(reward, dtype=np.float64)) if reward is not None else 0.0,
                       embedding=embedder(fields[config.coverage_field]) if embedder else None)
         path = self.buffer.dir.incoming / f"{uuid.uuid4().hex}.tmp"
-        write_episode(path, fields, signature, steps, fsync=config.fsync)
+        write_episode(path, fields, signature, _layout(tuple(signature.items()), steps),
+                      fsync=config.fsync)
         self.signature = signature
         self.staged.append(StagedEpisode(path, entry))
 

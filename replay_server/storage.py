@@ -57,10 +57,9 @@ class EpisodeLayout:
         self.size = offset + len(EPISODE_TRAILER)
 
 
-def write_episode(path: Path, fields: dict[str, np.ndarray], signature: Signature, steps: int,
-                  fsync: bool) -> None:
+def write_episode(path: Path, fields: dict[str, np.ndarray], signature: Signature,
+                  layout: EpisodeLayout, fsync: bool) -> None:
     """One writev of header, fields and trailer; fdatasync'd when `fsync`."""
-    layout = EpisodeLayout(signature, steps)
     head = EPISODE_MAGIC + struct.pack("<I", len(layout.header)) + layout.header
     parts, pos = [head], len(head)
     for name, spec in signature.items():
@@ -91,10 +90,9 @@ def episode_file_ok(path: Path, layout: EpisodeLayout) -> bool:
         return False
 
 
-def read_rows(fd: int, layout: EpisodeLayout, signature: Signature, start: int,
-              out: dict[str, np.ndarray]) -> None:
-    """Reads steps [start, start + len(out[name])) of every field straight into `out`."""
-    for name in signature:
+def read_rows(fd: int, layout: EpisodeLayout, start: int, out: dict[str, np.ndarray]) -> None:
+    """Reads steps [start, start + len(out[name])) of each field in `out` straight into it."""
+    for name in out:
         view = raw_bytes(out[name])
         offset = layout.offsets[name] + start * layout.row_bytes[name]
         if os.preadv(fd, [view], offset) != len(view):

@@ -3,6 +3,7 @@
 Shapes: an episode field is [T, *trailing]; a sampled batch field is [B, L, *trailing].
 """
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,7 +49,7 @@ def to_array(tensor: replay_pb2.Tensor, where: str) -> np.ndarray:
     if any(d < 0 for d in shape):
         raise InvalidArgument(f"{where}.shape: negative dimension in {list(shape)}")
     dtype = wire_dtype(tensor.dtype)
-    expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    expected = math.prod(shape) * dtype.itemsize
     if len(tensor.data) != expected:
         raise InvalidArgument(f"{where}.data: {len(tensor.data)} bytes, but shape {list(shape)} "
                               f"of {tensor.dtype} needs {expected}")

@@ -15,8 +15,10 @@ Messages handled (see protos/replay/v1/replay.proto):
     SampleSequencesResponse encode (server), decode (client)
 """
 
+import functools
+import math
 import struct
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,37 +59,42 @@ def _string(field: int, text: str) -> bytes:
 # ----- decoding
 
 def _read_varint(buf: memoryview, pos: int) -> tuple[int, int]:
-    result = shift = 0
-    while True:
-        if pos >= len(buf) or shift > 63:
-            raise InvalidArgument("request: malformed protobuf (truncated varint)")
+    try:
         byte = buf[pos]
-        pos += 1
-        result |= (byte & 0x7F) << shift
-        if byte < 0x80:
-            return result, pos
-        shift += 7
+        if byte < 0x80:  # the common case: field keys, lengths and dims under 128
+            return byte, pos + 1
+        result, shift = byte & 0x7F, 7
+        while shift < 70:
+            byte = buf[pos + shift // 7]
+            result |= (byte & 0x7F) << shift
+            if byte < 0x80:
+                return result, pos + shift // 7 + 1
+            shift += 7
+    except IndexError:
+        pass
+    raise InvalidArgument("request: malformed protobuf (truncated varint)")
 
 
-def _fields(buf: memoryview) -> Iterator[tuple[int, int, object]]:
+def _fields(buf: memoryview) -> list[tuple[int, int, object]]:
     """(field number, wire type, value): an int for varints, a memoryview otherwise."""
-    pos = 0
-    while pos < len(buf):
+    out, pos, end = [], 0, len(buf)
+    while pos < end:
         key, pos = _read_varint(buf, pos)
-        field, wire_type = key >> 3, key & 7
+        wire_type = key & 7
         if wire_type == VARINT:
             value, pos = _read_varint(buf, pos)
-        elif wire_type in (FIXED64, FIXED32, LENGTH):
-            if wire_type == LENGTH:
-                size, pos = _read_varint(buf, pos)
-            else:
-                size = 8 if wire_type == FIXED64 else 4
-            if pos + size > len(buf):
-                raise InvalidArgument("request: malformed protobuf (truncated field)")
+        elif wire_type == LENGTH:
+            size, pos = _read_varint(buf, pos)
+            value, pos = buf[pos:pos + size], pos + size
+        elif wire_type in (FIXED64, FIXED32):
+            size = 8 if wire_type == FIXED64 else 4
             value, pos = buf[pos:pos + size], pos + size
         else:
             raise InvalidArgument(f"request: malformed protobuf (wire type {wire_type})")
-        yield field, wire_type, value
+        if pos > end:
+            raise InvalidArgument("request: malformed protobuf (truncated field)")
+        out.append((key >> 3, wire_type, value))
+    return out
 
 
 def _signed(value: int) -> int:
@@ -221,20 +228,27 @@ def encode_sample_chunk(specs: Mapping[str, tuple[str, tuple[int, ...]]], rows: 
                         fill: Callable[[dict[str, np.ndarray]], None], batch_index: int,
                         row_start: int, last_chunk: bool) -> bytes:
     """A SampleSequencesResponse whose field arrays [rows, *shape] `fill` writes in place."""
-    headers, sizes = {}, {}
-    for name, (dtype, shape) in specs.items():
-        sizes[name] = rows * int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
-        headers[name] = _field_entry_header(name, dtype, (rows, *shape), sizes[name])
+    headers, total = _chunk_layout(tuple(specs.items()), rows)
     trailer = (_key(2, VARINT) + _varint(batch_index) + _key(3, VARINT) + _varint(row_start)
                + (_key(4, VARINT) + b"\x01" if last_chunk else b""))
-    total = sum(len(h) + sizes[n] for n, h in headers.items()) + len(trailer)
-    buffer = np.empty(total, np.uint8)
-    views, pos = {}, 0
-    for name, (dtype, shape) in specs.items():
-        buffer[pos:pos + len(headers[name])] = np.frombuffer(headers[name], np.uint8)
-        pos += len(headers[name])
-        views[name] = buffer[pos:pos + sizes[name]].view(wire_dtype(dtype)).reshape(rows, *shape)
-        pos += sizes[name]
-    buffer[pos:] = np.frombuffer(trailer, np.uint8)
+    buffer = np.empty(total + len(trailer), np.uint8)
+    views = {}
+    for name, dtype, shape, header, pos, size in headers:
+        buffer[pos - len(header):pos] = header
+        views[name] = buffer[pos:pos + size].view(wire_dtype(dtype)).reshape(rows, *shape)
+    buffer[total:] = np.frombuffer(trailer, np.uint8)
     fill(views)
     return buffer.tobytes()
+
+
+@functools.lru_cache(maxsize=256)
+def _chunk_layout(specs: tuple, rows: int) -> tuple[list, int]:
+    """Per field: (name, dtype, shape, header bytes, data offset, data size); and the total."""
+    headers, pos = [], 0
+    for name, (dtype, shape) in specs:
+        size = rows * math.prod(shape) * np.dtype(dtype).itemsize
+        header = np.frombuffer(_field_entry_header(name, dtype, (rows, *shape), size), np.uint8)
+        pos += len(header)
+        headers.append((name, dtype, shape, header, pos, size))
+        pos += size
+    return headers, pos
