@@ -172,7 +172,7 @@ class ReplayBuffer:
             if self.signature is not None and signature != self.signature:
                 raise InvalidArgument("fields: another stream fixed a different signature first: "
                                       f"{signature_json(self.signature)}")
-            before = set(self.index.entries)
+            first_new_id = self.counters["next_id"]
             evicted = []
             for item in staged:
                 item.entry.id = self.counters["next_id"]
@@ -188,12 +188,12 @@ class ReplayBuffer:
             self.journal.append({
                 "signature": signature_json(signature),
                 "entries": [s.entry.to_json() for s in kept],
-                "evicted": [i for i in evicted if i in before],
+                "evicted": [i for i in evicted if i < first_new_id],
                 "counters": dict(self.counters),
                 "admission": self.admission.state(),
             }, fsync=self.config.fsync)
             for episode_id in evicted:
-                if episode_id in before:
+                if episode_id < first_new_id:  # the stream's own evicted ones are in incoming/
                     self.dir.episode_path(episode_id).unlink()
             self.lock.notify_all()
             snapshot_due = self.journal.num_records >= self.config.snapshot_every
