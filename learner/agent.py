@@ -1,0 +1,155 @@
+"""The agent: world model, actor-critic(s), Plan2Explore, optimisers, and one training step.
+
+`Agent.train(batch)` reads top to bottom: world model, ensemble, then each actor-critic in
+imagination from every valid posterior state of the batch. `Policy` is the acting part
+(encoder, RSSM, actor) with explicit recurrent state, for actor workers.
+"""
+
+import math
+
+import torch
+from torch import nn
+
+from learner.behavior import ActorCritic, Plan2Explore
+from learner.world_model import WorldModel
+
+
+class Policy(nn.Module):
+    """policy(state, obs, is_first) -> (state, action); state = (latent, previous action)."""
+
+    def __init__(self, world_model: WorldModel, actor_critic: ActorCritic):
+        super().__init__()
+        self.encoder, self.rssm = world_model.encoder, world_model.rssm
+        self.actor = actor_critic
+
+    def initial(self, batch: int) -> tuple[dict, torch.Tensor]:
+        latent = self.rssm.initial(batch)
+        return latent, torch.zeros(batch, self.actor.action_dim, device=latent["deter"].device)
+
+    @torch.inference_mode()
+    def forward(self, state, obs: torch.Tensor, is_first: torch.Tensor, sample: bool = True):
+        """obs [N, ...], is_first [N] -> (new state, one-hot action [N, A])."""
+        latent, prev_action = state
+        keep = (~is_first.bool()).float().unsqueeze(-1)
+        latent = {"deter": latent["deter"] * keep, "stoch": latent["stoch"] * keep.unsqueeze(-1)}
+        prior = self.rssm.img_step(latent, self.rssm.img_in_action(prev_action * keep))
+        post = self.rssm.obs_step(prior, self.rssm.obs_embed(self.encoder(obs)))
+        action = self.actor.act(self.rssm.feat(post), sample)
+        return (post, action), action
+
+
+def _adam(params, lr: float, eps: float) -> torch.optim.Adam:
+    return torch.optim.Adam(params, lr=lr, eps=eps)
+
+
+class Agent(nn.Module):
+    def __init__(self, obs_shape: tuple[int, ...], obs_dtype: str, action_dim: int, config):
+        super().__init__()
+        self.config = config
+        wm, bc, p2e = config.world_model, config.behavior, config.plan2explore
+        self.world_model = WorldModel(obs_shape, obs_dtype, action_dim, config)
+        feat = self.world_model.rssm.feat_dim
+        self.task_behavior = ActorCritic(feat, action_dim, config)
+        self.explore = None
+        self.explore_behavior = None
+        if p2e.enabled:
+            stoch = config.model.stoch * config.model.classes
+            self.explore = Plan2Explore(feat, action_dim, stoch, config)
+            if p2e.separate_policies:
+                self.explore_behavior = ActorCritic(feat, action_dim, config)
+        behaviors = [b for b in (self.task_behavior, self.explore_behavior) if b is not None]
+        self.optimizers = {"world_model": _adam(self.world_model.parameters(), wm.lr, wm.eps)}
+        for name, b in zip(("task", "explore"), behaviors):
+            self.optimizers[f"{name}_actor"] = _adam(b.actor.parameters(), bc.actor_lr, bc.eps)
+            self.optimizers[f"{name}_critic"] = _adam(b.critic.parameters(), bc.critic_lr, bc.eps)
+        if self.explore is not None:
+            self.optimizers["ensemble"] = _adam(self.explore.parameters(), p2e.lr, wm.eps)
+        self.register_buffer("updates", torch.zeros((), dtype=torch.long))
+        self.anchor: dict[str, torch.Tensor] | None = None  # L2 baseline: previous task's weights
+
+    def acting_behavior(self) -> ActorCritic:
+        """The policy that explores (and collects data): Plan2Explore's when it has its own."""
+        return self.explore_behavior or self.task_behavior
+
+    def policy(self) -> Policy:
+        return Policy(self.world_model, self.acting_behavior())
+
+    def num_parameters(self) -> dict[str, int]:
+        parts = {"world_model": self.world_model, "task_behavior": self.task_behavior,
+                 "explore_behavior": self.explore_behavior, "ensemble": self.explore}
+        return {k: sum(p.numel() for p in m.parameters()) for k, m in parts.items() if m is not None}
+
+    # ----- the training step
+
+    def train(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        metrics = {}
+        wm_loss, wm_metrics, post = self.world_model.loss(batch)
+        wm_loss = wm_loss + self._l2("world_model.")
+        metrics.update(wm_metrics, world_model_loss=wm_loss,
+                       world_model_grad_norm=self._step("world_model", wm_loss, self.world_model))
+
+        mask = batch["valid"].float() if "valid" in batch else torch.ones_like(batch["reward"])
+        if self.explore is not None:
+            loss = self.explore.loss(post, batch["action"].float(), mask, self.world_model.rssm.feat)
+            metrics.update(ensemble_loss=loss,
+                           ensemble_grad_norm=self._step("ensemble", loss, self.explore))
+
+        keep = mask.reshape(-1).bool()
+        start = {k: v.detach().flatten(0, 1)[keep] for k, v in post.items()}
+        start_cont = 1.0 - batch["is_terminal"].float().reshape(-1)[keep]
+        for name, behavior, reward_fn in self._behaviors():
+            actor_loss, critic_loss, ac_metrics = behavior.loss(
+                self.world_model, start, start_cont, reward_fn)
+            metrics.update({f"{name}_{k}": v for k, v in ac_metrics.items()})
+            metrics[f"{name}_actor_loss"] = actor_loss
+            metrics[f"{name}_critic_loss"] = critic_loss
+            metrics[f"{name}_actor_grad_norm"] = self._step(
+                f"{name}_actor", actor_loss + self._l2(f"{name}_behavior.actor."), behavior.actor)
+            metrics[f"{name}_critic_grad_norm"] = self._step(
+                f"{name}_critic", critic_loss + self._l2(f"{name}_behavior.critic."),
+                behavior.critic)
+            behavior.update_slow_critic()
+        self.updates += 1
+        out = {k: float(v.detach()) for k, v in metrics.items()}
+        bad = [k for k, v in out.items() if not math.isfinite(v)]
+        if bad:
+            raise FloatingPointError(f"non-finite losses at update {int(self.updates)}: {bad}")
+        return out
+
+    def _behaviors(self):
+        """(name, actor-critic, reward_fn) for each policy being trained this step."""
+        wm, p2e = self.world_model, self.config.plan2explore
+        extrinsic = lambda feat, actions: wm.reward_head(feat)
+        if self.explore is None:
+            return [("task", self.task_behavior, extrinsic)]
+        intrinsic = lambda feat, actions: self.explore.intrinsic(feat, actions)
+        if self.explore_behavior is None:
+            mixed = lambda feat, actions: (p2e.intrinsic * intrinsic(feat, actions)
+                                           + p2e.extrinsic * extrinsic(feat, actions))
+            return [("task", self.task_behavior, mixed)]
+        return [("task", self.task_behavior, extrinsic),
+                ("explore", self.explore_behavior, intrinsic)]
+
+    def _step(self, name: str, loss: torch.Tensor, module: nn.Module) -> torch.Tensor:
+        optimizer = self.optimizers[name]
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        clip = self.config.world_model.clip if name in ("world_model", "ensemble") \
+            else self.config.behavior.clip
+        norm = nn.utils.clip_grad_norm_(module.parameters(), clip)
+        optimizer.step()
+        return norm
+
+    # ----- the task-aware L2 baseline
+
+    def task_boundary(self) -> None:
+        """Snapshots the weights; from now on the L2 penalty pulls towards them."""
+        if self.config.l2.enabled:
+            self.anchor = {k: v.detach().clone() for k, v in self.named_parameters()}
+
+    def _l2(self, prefix: str) -> torch.Tensor:
+        if self.anchor is None:
+            return torch.zeros((), device=self.updates.device)
+        return self.config.l2.lam * sum(
+            (p - self.anchor[k]).pow(2).sum() for k, p in self.named_parameters()
+            if k.startswith(prefix) and p.requires_grad)

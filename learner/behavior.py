@@ -1,0 +1,130 @@
+"""Actor-critic trained in imagination, and Plan2Explore's ensemble.
+
+Imagined trajectories: states s_0..s_H [H+1, N, ...] from N start states (every valid
+posterior of the batch); action[t] is taken in s_t; reward[t] and cont[t] belong to arriving
+at s_t (index 0 unused, as in maths.lambda_return).
+"""
+
+import copy
+from collections.abc import Callable
+
+import torch
+from torch import nn
+
+from learner.maths import disagreement, lambda_return, percentile_scale, unimix
+from learner.nets import mlp
+from learner.world_model import ScalarHead, WorldModel
+
+
+class ActorCritic(nn.Module):
+    def __init__(self, feat_dim: int, action_dim: int, config):
+        super().__init__()
+        model, self.cfg = config.model, config.behavior
+        self.v3 = config.algo == "dreamerv3"
+        self.mix, self.action_dim = model.unimix, action_dim
+        self.actor = mlp(feat_dim, action_dim, model.units, model.layers, model.norm, model.act)
+        self.critic = ScalarHead(feat_dim, model, twohot=self.v3)
+        self.slow_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        self.register_buffer("return_range", torch.zeros(2))
+        self.register_buffer("updates", torch.zeros((), dtype=torch.long))
+
+    def logits(self, feat: torch.Tensor) -> torch.Tensor:
+        return unimix(self.actor(feat), self.mix)
+
+    def act(self, feat: torch.Tensor, sample: bool = True) -> torch.Tensor:
+        """One-hot actions [N, A]: sampled, or the mode."""
+        logits = self.logits(feat)
+        index = torch.multinomial(logits.softmax(-1), 1).squeeze(-1) if sample else logits.argmax(-1)
+        return nn.functional.one_hot(index, logits.shape[-1]).float()
+
+    def loss(self, world_model: WorldModel, start: dict[str, torch.Tensor],
+             start_cont: torch.Tensor, reward_fn: Callable) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        """(actor loss, critic loss, metrics) from imagining H steps from start [N, ...].
+
+        start_cont [N]: 1 - is_terminal of the start states. reward_fn(feat [H+1, N, F],
+        actions [H+1, N, A]) -> [H+1, N]. The world model is not updated here: imagination
+        runs without gradients (REINFORCE needs none through the dynamics).
+        """
+        horizon, discount = self.cfg.horizon, self.cfg.discount
+        with torch.no_grad():
+            states, actions = world_model.rssm.imagine(self.act, start, horizon)
+            feat = world_model.rssm.feat(states)
+            reward = reward_fn(feat, actions)
+            cont = discount * world_model.cont(feat)
+            cont[0] = discount * start_cont
+            value = self.slow_critic(feat)
+            returns = lambda_return(reward, cont, value, self.cfg.lam)  # [H, N]
+            weight = torch.cumprod(torch.cat([torch.ones_like(cont[:1]), cont[1:horizon]]), 0)
+            advantage = returns - value[:-1]
+            if self.cfg.return_norm:
+                first = not bool(self.return_range.any())
+                scale, new_range = percentile_scale(returns, None if first else self.return_range)
+                self.return_range.copy_(new_range)
+                advantage = advantage / scale
+        logp_all = self.logits(feat[:-1]).log_softmax(-1)
+        logp = (logp_all * actions[:-1]).sum(-1)
+        entropy = -(logp_all.exp() * logp_all).sum(-1)
+        actor_loss = -(weight * (logp * advantage + self.cfg.entropy * entropy)).mean()
+        critic_loss = (weight * self.critic.loss(feat[:-1], returns)).mean()
+        metrics = {"imagined_return": returns[0].mean(), "imagined_reward": reward[1:].mean(),
+                   "actor_entropy": entropy.mean(), "advantage": advantage.mean()}
+        return actor_loss, critic_loss, metrics
+
+    def update_slow_critic(self) -> None:
+        """Every `slow_critic_every` updates: a hard copy (mix 1) or an EMA step."""
+        self.updates += 1
+        if int(self.updates) % self.cfg.slow_critic_every == 0:
+            mix = self.cfg.slow_critic_mix
+            with torch.no_grad():
+                for slow, fast in zip(self.slow_critic.parameters(), self.critic.parameters()):
+                    slow.lerp_(fast, mix)
+
+
+class EnsembleLinear(nn.Module):
+    """K independent linear layers applied in one batched matmul: [K, M, I] -> [K, M, O]."""
+
+    def __init__(self, members: int, inp: int, out: int):
+        super().__init__()
+        bound = inp ** -0.5
+        self.weight = nn.Parameter(torch.empty(members, inp, out).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.zeros(members, 1, out))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class Plan2Explore(nn.Module):
+    """An ensemble of one-step predictors of the next stochastic latent from (feat, action);
+    their disagreement is the intrinsic reward. Trained on posteriors with the world model
+    frozen (its inputs and targets are detached)."""
+
+    def __init__(self, feat_dim: int, action_dim: int, target_dim: int, config):
+        super().__init__()
+        k, units = config.plan2explore.ensemble, config.model.units
+        act = nn.ELU if config.model.act == "elu" else nn.SiLU
+        self.net = nn.Sequential(EnsembleLinear(k, feat_dim + action_dim, units), act(),
+                                 EnsembleLinear(k, units, units), act(),
+                                 EnsembleLinear(k, units, target_dim))
+        self.members = k
+
+    def forward(self, feat: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """[*, F], [*, A] -> predictions [K, *, target]."""
+        x = torch.cat([feat, action], -1)
+        lead = x.shape[:-1]
+        out = self.net(x.reshape(1, -1, x.shape[-1]).expand(self.members, -1, -1))
+        return out.reshape(self.members, *lead, -1)
+
+    def loss(self, post: dict[str, torch.Tensor], action: torch.Tensor, mask: torch.Tensor,
+             feat_fn: Callable) -> torch.Tensor:
+        """MSE of predicting stoch[t+1] from (feat[t], action[t+1]) on [B, T] posteriors."""
+        feat = feat_fn(post).detach()
+        target = post["stoch"].flatten(-2).detach()
+        pred = self(feat[:, :-1], action[:, 1:])
+        error = (pred - target[:, 1:]).pow(2).mean(-1)  # [K, B, T-1]
+        both = (mask[:, 1:] * mask[:, :-1]).unsqueeze(0)
+        return (error * both).sum() / (both.sum() * self.members).clamp(min=1)
+
+    def intrinsic(self, feat: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Intrinsic reward [H+1, N] for arriving at each imagined state (0 at the start)."""
+        reward = disagreement(self(feat[:-1], actions[:-1]))
+        return torch.cat([torch.zeros_like(reward[:1]), reward])

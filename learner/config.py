@@ -1,0 +1,118 @@
+"""Named presets from presets.yaml plus dotted `key=value` overrides, checked against defaults.
+
+    config = load(["dreamerv3", "XS"], ["behavior.horizon=10"])
+    config.behavior.horizon  # 10
+"""
+
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+import yaml
+
+PRESETS = Path(__file__).with_name("presets.yaml")
+
+
+class Config(Mapping):
+    """A read-only nested mapping with attribute access."""
+
+    def __init__(self, data: Mapping):
+        self._data = {k: Config(v) if isinstance(v, Mapping) else v for k, v in data.items()}
+
+    def __getattr__(self, name):
+        try:
+            return self._data[name]
+        except KeyError:
+            raise AttributeError(f"config has no key {name!r}") from None
+
+    def __getitem__(self, key):
+        return self._data[key]
+
+    def __iter__(self):
+        return iter(self._data)
+
+    def __len__(self):
+        return len(self._data)
+
+    def to_dict(self) -> dict:
+        return {k: v.to_dict() if isinstance(v, Config) else v for k, v in self._data.items()}
+
+    def __repr__(self):
+        return f"Config({self.to_dict()})"
+
+
+def _merge(base: dict, update: Mapping, where: str) -> None:
+    for key, value in update.items():
+        path = f"{where}{key}"
+        if key not in base:
+            raise ValueError(f"{path}: unknown key")
+        if isinstance(base[key], dict):
+            if not isinstance(value, Mapping):
+                raise ValueError(f"{path}: expected a mapping, got {value!r}")
+            _merge(base[key], value, path + ".")
+        else:
+            base[key] = _coerce(base[key], value, path)
+
+
+def _coerce(default, value, path: str):
+    """The value in the default's type; ints are accepted where floats are expected."""
+    if isinstance(default, bool) or isinstance(value, bool):
+        if not (isinstance(default, bool) and isinstance(value, bool)):
+            raise ValueError(f"{path}: expected {type(default).__name__}, got {value!r}")
+        return value
+    if isinstance(default, float) and isinstance(value, int):
+        return float(value)
+    if not isinstance(value, type(default)):
+        raise ValueError(f"{path}: expected {type(default).__name__}, got {value!r}")
+    return value
+
+
+def parse_override(text: str) -> dict:
+    """`a.b.c=value` (value parsed as YAML) -> {'a': {'b': {'c': value}}}."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key:
+        raise ValueError(f"--set {text!r}: expected key=value, e.g. behavior.horizon=10")
+    value = yaml.safe_load(raw) if raw else ""
+    for part in reversed(key.split(".")):
+        value = {part: value}
+    return value
+
+
+def load(presets: Iterable[str] = (), overrides: Iterable[str] = (),
+         path: Path = PRESETS) -> Config:
+    table = yaml.safe_load(path.read_text())
+    data = table["defaults"]
+    for name in presets:
+        if name not in table or name == "defaults":
+            choices = sorted(k for k in table if k != "defaults")
+            raise ValueError(f"preset {name!r}: unknown; choose from {choices}")
+        _merge(data, table[name], "")
+    for text in overrides:
+        _merge(data, parse_override(text), "")
+    return validate(Config(data))
+
+
+def validate(config: Config) -> Config:
+    checks = {
+        "algo": config.algo in ("dreamerv2", "dreamerv3"),
+        "precision": config.precision in ("float32", "bf16"),
+        "batch_size": config.batch_size > 0,
+        "batch_length": config.batch_length > 1,
+        "train_ratio": config.train_ratio > 0,
+        "model.act": config.model.act in ("elu", "silu"),
+        "model.unimix": 0 <= config.model.unimix < 1,
+        "behavior.horizon": config.behavior.horizon > 0,
+        "behavior.discount": 0 < config.behavior.discount <= 1,
+        "behavior.lam": 0 <= config.behavior.lam <= 1,
+        "behavior.slow_critic_mix": 0 < config.behavior.slow_critic_mix <= 1,
+        "plan2explore.ensemble": config.plan2explore.ensemble > 1,
+        **{f"model.{k}": config.model[k] > 0 for k in
+           ("deter", "stoch", "classes", "units", "layers", "cnn_depth", "embed", "grid_embed",
+            "grid_values")},
+    }
+    for key, ok in checks.items():
+        if not ok:
+            value = config
+            for part in key.split("."):
+                value = value[part]
+            raise ValueError(f"{key}: invalid value {value!r}")
+    return config

@@ -1,0 +1,158 @@
+"""Pure tensor maths for the Dreamer learner: symlog, two-hot, categorical latents, KL losses,
+lambda returns, return normalisation and Plan2Explore disagreement.
+
+Shape convention: B batch, T time, H imagination horizon, N flattened start states, S latent
+groups, C classes per group, K bins or ensemble members, D feature dim; `*` any leading dims.
+"""
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+
+def symlog(x: Tensor) -> Tensor:
+    """sign(x) * log(1 + |x|), elementwise."""
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x: Tensor) -> Tensor:
+    """Inverse of `symlog`: sign(x) * (exp(|x|) - 1), elementwise."""
+    return torch.sign(x) * torch.expm1(x.abs())
+
+
+def twohot_bins(num: int = 255, low: float = -20.0, high: float = 20.0,
+                device: torch.device | str | None = None) -> Tensor:
+    """Evenly spaced bin centres [K] (in symlog space for rewards and values)."""
+    return torch.linspace(low, high, num, device=device)
+
+
+def twohot(y: Tensor, bins: Tensor) -> Tensor:
+    """Two-hot encoding [*, K] of targets y [*] over sorted bins [K]; rows sum to 1.
+
+    The weight is split linearly between the two neighbouring bins; values outside the range
+    go entirely to the end bin.
+    """
+    y = y.detach()
+    k = bins.shape[0]
+    below = (torch.searchsorted(bins, y.contiguous(), right=True) - 1).clamp(0, k - 2)
+    above = below + 1
+    # Clamping the fraction to [0, 1] sends out-of-range values wholly to the end bin.
+    frac = ((y - bins[below]) / (bins[above] - bins[below])).clamp(0.0, 1.0).unsqueeze(-1)
+    return (F.one_hot(below, k).to(bins.dtype) * (1 - frac)
+            + F.one_hot(above, k).to(bins.dtype) * frac)
+
+
+def twohot_mean(logits: Tensor, bins: Tensor) -> Tensor:
+    """Expected bin value [*] of logits [*, K] (in bin space; apply `symexp` afterwards)."""
+    return torch.softmax(logits, -1) @ bins
+
+
+def twohot_loss(logits: Tensor, y: Tensor, bins: Tensor) -> Tensor:
+    """Cross-entropy [*] of logits [*, K] against the two-hot encoding of y [*] (bin space).
+
+    No gradient flows into y.
+    """
+    return -(twohot(y, bins) * torch.log_softmax(logits, -1)).sum(-1)
+
+
+def unimix(logits: Tensor, mix: float = 0.01) -> Tensor:
+    """Logits [*, C] of (1 - mix) * softmax(logits) + mix / C; identity when mix is 0."""
+    if mix == 0:
+        return logits
+    probs = (1 - mix) * torch.softmax(logits, -1) + mix / logits.shape[-1]
+    return torch.log(probs)
+
+
+def sample_straight_through(logits: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """One-hot sample [*, S, C] per group of Categorical(logits [*, S, C]).
+
+    The forward value is the exact one-hot; the gradient is that of softmax(logits).
+    The generator must live on the same device as the logits.
+    """
+    probs = torch.softmax(logits, -1)
+    classes = probs.shape[-1]
+    index = torch.multinomial(probs.detach().reshape(-1, classes), 1, generator=generator)
+    onehot = F.one_hot(index.squeeze(-1), classes).to(probs.dtype).reshape(probs.shape)
+    # Parenthesised so the forward value is exactly the one-hot: (1 + p) - p need not be 1.
+    return onehot + (probs - probs.detach())
+
+
+def categorical_kl(lhs_logits: Tensor, rhs_logits: Tensor) -> Tensor:
+    """KL(lhs || rhs) [*] of categorical logits [*, S, C], summed over S and C."""
+    lhs_log = torch.log_softmax(lhs_logits, -1)
+    rhs_log = torch.log_softmax(rhs_logits, -1)
+    return (lhs_log.exp() * (lhs_log - rhs_log)).sum((-2, -1))
+
+
+def masked_mean(x: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Mean of x [*], over the elements where mask [*] is 1 when given."""
+    return x.mean() if mask is None else (x * mask).sum() / mask.sum().clamp(min=1)
+
+
+def kl_loss_v2(post_logits: Tensor, prior_logits: Tensor, balance: float = 0.8,
+               free: float = 0.0, mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """DreamerV2 balanced KL loss of post/prior logits [*, S, C].
+
+    loss = balance * max(free, mean KL(sg(post) || prior))
+         + (1 - balance) * max(free, mean KL(post || sg(prior))).
+    Returns (loss scalar, detached KL(post || prior) [*] for logging).
+    """
+    dyn = masked_mean(categorical_kl(post_logits.detach(), prior_logits), mask).clamp(min=free)
+    rep = masked_mean(categorical_kl(post_logits, prior_logits.detach()), mask).clamp(min=free)
+    kl = categorical_kl(post_logits, prior_logits).detach()
+    return balance * dyn + (1 - balance) * rep, kl
+
+
+def kl_loss_v3(post_logits: Tensor, prior_logits: Tensor, free: float = 1.0,
+               dyn_scale: float = 0.5, rep_scale: float = 0.1, mask: Tensor | None = None
+               ) -> tuple[Tensor, Tensor]:
+    """DreamerV3 KL loss of post/prior logits [*, S, C] with free bits per element of [*].
+
+    loss = mean(dyn_scale * max(free, KL(sg(post) || prior))
+              + rep_scale * max(free, KL(post || sg(prior)))).
+    Returns (loss scalar, detached KL(post || prior) [*] for logging).
+    """
+    dyn = categorical_kl(post_logits.detach(), prior_logits).clamp(min=free)
+    rep = categorical_kl(post_logits, prior_logits.detach()).clamp(min=free)
+    kl = categorical_kl(post_logits, prior_logits).detach()
+    return masked_mean(dyn_scale * dyn + rep_scale * rep, mask), kl
+
+
+def lambda_return(reward: Tensor, cont: Tensor, value: Tensor, lam: float) -> Tensor:
+    """TD(lambda) returns [H, N] from reward, cont, value [H+1, N] aligned with s_0..s_H.
+
+    reward[t] is the reward for arriving at s_t, cont[t] the discount times the probability
+    that s_t is not terminal, value[t] = v(s_t); index 0 of reward and cont is unused.
+    R_H = value[H] and R_t = reward[t+1] + cont[t+1] * ((1 - lam) * value[t+1] + lam * R_{t+1}).
+    """
+    assert reward.shape == cont.shape == value.shape, (reward.shape, cont.shape, value.shape)
+    assert reward.dim() >= 1 and reward.shape[0] >= 2, reward.shape
+    returns = []
+    last = value[-1]
+    for t in reversed(range(reward.shape[0] - 1)):
+        last = reward[t + 1] + cont[t + 1] * ((1 - lam) * value[t + 1] + lam * last)
+        returns.append(last)
+    return torch.stack(returns[::-1])
+
+
+def percentile_scale(returns: Tensor, low_high: Tensor | None, decay: float = 0.99,
+                     p_low: float = 0.05, p_high: float = 0.95) -> tuple[Tensor, Tensor]:
+    """DreamerV3 return scale from returns [*] (detached).
+
+    low_high [2] is the previous EMA of the (p_low, p_high) percentiles, or None to start the
+    EMA at the current ones. Returns (scale = max(1, high - low) scalar, new low_high [2]).
+    """
+    flat = returns.detach().reshape(-1)
+    quantiles = torch.tensor([p_low, p_high], dtype=flat.dtype, device=flat.device)
+    current = torch.quantile(flat, quantiles)
+    if low_high is None:
+        new = current
+    else:
+        new = decay * low_high.detach().to(current) + (1 - decay) * current
+    return (new[1] - new[0]).clamp(min=1.0), new
+
+
+def disagreement(predictions: Tensor) -> Tensor:
+    """Plan2Explore intrinsic reward [*]: std over ensemble members of predictions [K, *, D]
+    (population std), averaged over D."""
+    return predictions.std(dim=0, correction=0).mean(-1)

@@ -1,0 +1,193 @@
+"""Building blocks: MLPs, the LayerNorm GRU, and encoders/decoders chosen by observation shape.
+
+Observation kinds (`obs_kind`), decided by shape and dtype, never by environment name:
+    image     uint8 [H, W, C], H and W multiples of 16 (64x64x3 pixels): CNN
+    grid      integer [...] (Minigrid's 7x7x3, MiniHack glyph crops): embedding per cell, MLP
+    vector    float [D]: MLP on symlog(x)
+"""
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from learner.maths import symlog
+
+ACTIVATIONS = {"elu": nn.ELU, "silu": nn.SiLU}
+
+
+def obs_kind(shape: tuple[int, ...], dtype: str) -> str:
+    if dtype == "uint8" and len(shape) == 3 and shape[0] >= 16 and shape[0] % 16 == 0 \
+            and shape[1] % 16 == 0 and shape[2] in (1, 3, 4):
+        return "image"
+    if dtype.startswith(("int", "uint")) or dtype == "bool":
+        return "grid"
+    if dtype.startswith("float") and len(shape) == 1:
+        return "vector"
+    raise ValueError(f"obs: no encoder for {dtype} {list(shape)}; expected uint8 [H, W, C] "
+                     "images, integer grids or float vectors")
+
+
+def dense(inp: int, out: int, norm: bool, act: str) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(inp, out, bias=not norm),
+                         *([nn.LayerNorm(out)] if norm else []), ACTIVATIONS[act]())
+
+
+def mlp(inp: int, out: int, units: int, layers: int, norm: bool, act: str,
+        zero_out: bool = False) -> nn.Sequential:
+    """`layers` hidden dense layers, then a linear output (zero-initialised for DreamerV3 heads)."""
+    hidden = [dense(inp if i == 0 else units, units, norm, act) for i in range(layers)]
+    head = nn.Linear(units if layers else inp, out)
+    if zero_out:
+        nn.init.zeros_(head.weight)
+        nn.init.zeros_(head.bias)
+    return nn.Sequential(*hidden, head)
+
+
+class LayerNormGRU(nn.Module):
+    """GRU with one fused LayerNorm'd projection and update bias -1 (Hafner's RSSM cell)."""
+
+    def __init__(self, inp: int, size: int, norm: bool = True):
+        super().__init__()
+        self.project = nn.Linear(inp + size, 3 * size, bias=not norm)
+        self.norm = nn.LayerNorm(3 * size) if norm else nn.Identity()
+
+    def forward(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        reset, cand, update = self.norm(self.project(torch.cat([x, h], -1))).chunk(3, -1)
+        reset = torch.sigmoid(reset)
+        cand = torch.tanh(reset * cand)
+        update = torch.sigmoid(update - 1)
+        return update * cand + (1 - update) * h
+
+
+class ImageEncoder(nn.Module):
+    """4 stride-2 convolutions (depth d, 2d, 4d, 8d): [*, H, W, C] uint8 -> [*, E]."""
+
+    def __init__(self, shape: tuple[int, ...], depth: int, norm: bool, act: str):
+        super().__init__()
+        h, w, c = shape
+        layers, channels = [], c
+        for i in range(4):
+            out = depth * 2 ** i
+            layers += [nn.Conv2d(channels, out, 4, 2, 1, bias=not norm),
+                       *([nn.GroupNorm(1, out)] if norm else []), ACTIVATIONS[act]()]
+            channels = out
+        self.net = nn.Sequential(*layers, nn.Flatten())
+        self.out_dim = channels * (h // 16) * (w // 16)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        lead = obs.shape[:-3]
+        x = obs.reshape(-1, *obs.shape[-3:]).permute(0, 3, 1, 2).float() / 255.0 - 0.5
+        return self.net(x).reshape(*lead, -1)
+
+
+class ImageDecoder(nn.Module):
+    """Transposed mirror of ImageEncoder: [*, F] -> image mean [*, H, W, C] in [-0.5, 0.5] units."""
+
+    def __init__(self, feat: int, shape: tuple[int, ...], depth: int, norm: bool, act: str):
+        super().__init__()
+        h, w, c = shape
+        self.start = (depth * 8, h // 16, w // 16)
+        self.project = nn.Linear(feat, math.prod(self.start))
+        layers, channels = [], depth * 8
+        for i in reversed(range(4)):
+            last = i == 0
+            out = c if last else depth * 2 ** (i - 1)
+            layers.append(nn.ConvTranspose2d(channels, out, 4, 2, 1, bias=last or not norm))
+            if not last:
+                layers += [*([nn.GroupNorm(1, out)] if norm else []), ACTIVATIONS[act]()]
+            channels = out
+        self.net = nn.Sequential(*layers)
+        self.shape = shape
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        lead = feat.shape[:-1]
+        x = self.project(feat.reshape(-1, feat.shape[-1])).reshape(-1, *self.start)
+        return self.net(x).permute(0, 2, 3, 1).reshape(*lead, *self.shape)
+
+    def loss(self, feat: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """Per step: -log N(obs; mean, 1) up to a constant, summed over pixels -> [*]."""
+        target = obs.float() / 255.0 - 0.5
+        return 0.5 * (self(feat) - target).pow(2).flatten(-3).sum(-1)
+
+
+class GridEncoder(nn.Module):
+    """Categorical grids: each cell value gets an embedding (per channel), then an MLP."""
+
+    def __init__(self, shape: tuple[int, ...], values: int, embed: int, units: int,
+                 out: int, norm: bool, act: str):
+        super().__init__()
+        self.shape, self.values = tuple(shape), values
+        channels = shape[-1] if len(shape) > 1 else 1
+        self.register_buffer("offsets", torch.arange(channels) * values, persistent=False)
+        self.embedding = nn.Embedding(values * channels, embed)
+        self.net = nn.Sequential(dense(math.prod(shape) * embed, units, norm, act),
+                                 dense(units, out, norm, act))
+        self.out_dim = out
+
+    def indices(self, obs: torch.Tensor) -> torch.Tensor:
+        x = obs.long()
+        if len(self.shape) > 1:
+            x = x + self.offsets
+        return x
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        lead = obs.shape[:len(obs.shape) - len(self.shape)]
+        return self.net(self.embedding(self.indices(obs)).reshape(*lead, -1))
+
+
+class GridDecoder(nn.Module):
+    """Per-cell categorical logits; the loss is the cross-entropy summed over cells."""
+
+    def __init__(self, feat: int, shape: tuple[int, ...], values: int, units: int, layers: int,
+                 norm: bool, act: str):
+        super().__init__()
+        self.shape, self.values = tuple(shape), values
+        self.net = mlp(feat, math.prod(shape) * values, units, layers, norm, act)
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        return self.net(feat).reshape(*feat.shape[:-1], *self.shape, self.values)
+
+    def loss(self, feat: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        logits = self(feat)
+        nll = F.cross_entropy(logits.reshape(-1, self.values), obs.long().reshape(-1),
+                              reduction="none")
+        return nll.reshape(obs.shape[:len(obs.shape) - len(self.shape)] + (-1,)).sum(-1)
+
+
+class VectorEncoder(nn.Module):
+    def __init__(self, dim: int, units: int, out: int, norm: bool, act: str):
+        super().__init__()
+        self.net = nn.Sequential(dense(dim, units, norm, act), dense(units, out, norm, act))
+        self.out_dim = out
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(symlog(obs.float()))
+
+
+class VectorDecoder(nn.Module):
+    def __init__(self, feat: int, dim: int, units: int, layers: int, norm: bool, act: str):
+        super().__init__()
+        self.net = mlp(feat, dim, units, layers, norm, act)
+
+    def forward(self, feat):
+        return self.net(feat)
+
+    def loss(self, feat: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        return 0.5 * (self(feat) - symlog(obs.float())).pow(2).sum(-1)
+
+
+def make_encoder_decoder(shape, dtype, feat_dim, model) -> tuple[nn.Module, nn.Module]:
+    """The encoder and decoder for observations of this shape and dtype."""
+    kind = obs_kind(tuple(shape), dtype)
+    if kind == "image":
+        return (ImageEncoder(shape, model.cnn_depth, model.norm, model.act),
+                ImageDecoder(feat_dim, shape, model.cnn_depth, model.norm, model.act))
+    if kind == "grid":
+        return (GridEncoder(shape, model.grid_values, model.grid_embed, model.units, model.embed,
+                            model.norm, model.act),
+                GridDecoder(feat_dim, shape, model.grid_values, model.units, model.layers,
+                            model.norm, model.act))
+    return (VectorEncoder(shape[0], model.units, model.embed, model.norm, model.act),
+            VectorDecoder(feat_dim, shape[0], model.units, model.layers, model.norm, model.act))

@@ -1,0 +1,104 @@
+# The learner's settings: `defaults`, then named presets applied left to right, then dotted
+# overrides (`--set behavior.horizon=10`). A preset may only set keys that `defaults` has.
+defaults:
+  seed: 0
+  device: cpu              # cpu | cuda | cuda:N
+  precision: float32       # float32 | bf16 (autocast, CUDA only)
+  compile: false           # torch.compile the train step (CUDA)
+  algo: dreamerv2          # loss details: dreamerv2 | dreamerv3
+  batch_size: 16
+  batch_length: 50
+  train_ratio: 80          # replayed steps per inserted env step (paper: 16 x 50 per 10 steps)
+  model:
+    deter: 1024            # GRU units
+    stoch: 32              # categorical latents ...
+    classes: 32            # ... of this many classes
+    units: 400             # dense hidden units
+    layers: 4              # MLP layers of every head
+    cnn_depth: 48
+    embed: 1024            # symbolic encoder output size
+    grid_embed: 16         # embedding size per categorical grid cell value
+    grid_values: 16        # grid cell values are 0 .. grid_values-1 (Minigrid ids are < 11)
+    norm: true             # LayerNorm in MLPs and CNNs
+    act: elu               # elu | silu
+    unimix: 0.0            # uniform mix of the latent categoricals
+  world_model:
+    lr: 1.0e-4
+    eps: 1.0e-5
+    clip: 100.0
+    kl_scale: 1.0
+    kl_balance: 0.8        # dreamerv2
+    kl_free: 0.0           # dreamerv2: free nats on the batch mean; dreamerv3: free bits
+    kl_dyn: 0.5            # dreamerv3
+    kl_rep: 0.1            # dreamerv3
+    reward_scale: 1.0
+    cont_scale: 1.0
+    recon_only: false      # only the decoder shapes the RSSM; no continue head
+  behavior:
+    horizon: 15
+    discount: 0.99
+    lam: 0.95
+    actor_lr: 8.0e-5
+    critic_lr: 2.0e-4
+    eps: 1.0e-5
+    clip: 100.0
+    entropy: 2.0e-3
+    slow_critic_every: 100  # updates between slow-critic updates
+    slow_critic_mix: 1.0    # 1: hard copy (dreamerv2); 0.02: EMA (dreamerv3)
+    return_norm: false      # dreamerv3: divide advantages by max(1, P95 - P5) of returns
+  plan2explore:
+    enabled: false
+    ensemble: 10
+    lr: 3.0e-4
+    intrinsic: 0.9         # reward = intrinsic * r_i + extrinsic * r_e
+    extrinsic: 0.9
+    separate_policies: false  # true: a second actor-critic on the extrinsic reward for evaluation
+  l2:
+    enabled: false         # task-aware baseline: lambda * ||theta - theta_prev_task||^2
+    lam: 1.0
+  learner:
+    publish_every: 100     # updates between policy weight broadcasts
+    checkpoint_every: 1000
+    log_every: 100
+    prefetch: 4
+
+# Loss details (sizes come from the size presets below).
+dreamerv2:
+  algo: dreamerv2
+  batch_length: 50
+
+dreamerv3:
+  algo: dreamerv3
+  batch_length: 64
+  model: {act: silu, unimix: 0.01}
+  world_model: {kl_free: 1.0, lr: 1.0e-4, eps: 1.0e-8, clip: 1000.0}
+  behavior:
+    discount: 0.997
+    actor_lr: 3.0e-5
+    critic_lr: 3.0e-5
+    eps: 1.0e-5
+    entropy: 3.0e-4
+    slow_critic_every: 1
+    slow_critic_mix: 0.02
+    return_norm: true
+
+# Sizes. XS/S/M have DreamerV3's GRU, dense and CNN widths (all 32 x 32 latents).
+tiny:
+  batch_size: 4
+  batch_length: 16
+  model: {deter: 128, units: 128, layers: 2, cnn_depth: 8, embed: 128, grid_embed: 8}
+XS:
+  model: {deter: 256, units: 256, layers: 1, cnn_depth: 24, embed: 256}
+S:
+  model: {deter: 512, units: 512, layers: 2, cnn_depth: 32, embed: 512}
+M:
+  model: {deter: 1024, units: 640, layers: 3, cnn_depth: 48, embed: 640}
+
+# The paper's MiniHack settings (LayerNorm everywhere was already the default).
+minihack:
+  behavior: {actor_lr: 1.0e-4, critic_lr: 1.0e-4}
+
+# Plan2Explore as the paper ran it: decoder-only world-model gradients.
+p2e:
+  plan2explore: {enabled: true}
+  world_model: {recon_only: true}

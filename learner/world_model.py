@@ -1,0 +1,113 @@
+"""Encoder, RSSM, decoder and reward/continue heads, with the two presets' loss details.
+
+Batch (from the replay server): obs [B, T, ...], action [B, T, A] one-hot, reward [B, T],
+is_first / is_terminal [B, T] bool, valid [B, T] bool (false on padding).
+"""
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from learner.maths import (kl_loss_v2, kl_loss_v3, masked_mean, symexp, symlog, twohot_bins,
+                           twohot_loss, twohot_mean)
+from learner.nets import make_encoder_decoder, mlp
+from learner.rssm import RSSM
+
+BATCH_FIELDS = ("obs", "action", "reward", "is_first", "is_terminal")
+
+
+class ScalarHead(nn.Module):
+    """An MLP predicting a scalar: MSE (dreamerv2) or twohot over symlog bins (dreamerv3)."""
+
+    def __init__(self, feat: int, model, twohot: bool):
+        super().__init__()
+        self.twohot = twohot
+        self.net = mlp(feat, 255 if twohot else 1, model.units, model.layers, model.norm,
+                       model.act, zero_out=twohot)
+        if twohot:
+            self.register_buffer("bins", twohot_bins(), persistent=False)
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        """The predicted value [*]."""
+        out = self.net(feat)
+        return symexp(twohot_mean(out, self.bins)) if self.twohot else out.squeeze(-1)
+
+    def loss(self, feat: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Per element [*]; targets carry no gradient."""
+        out, target = self.net(feat), target.detach()
+        if self.twohot:
+            return twohot_loss(out, symlog(target), self.bins)
+        return 0.5 * (out.squeeze(-1) - target).pow(2)
+
+
+class WorldModel(nn.Module):
+    def __init__(self, obs_shape: tuple[int, ...], obs_dtype: str, action_dim: int, config):
+        super().__init__()
+        model, self.cfg = config.model, config.world_model
+        self.v3 = config.algo == "dreamerv3"
+        feat = model.deter + model.stoch * model.classes
+        self.encoder, self.decoder = make_encoder_decoder(obs_shape, obs_dtype, feat, model)
+        self.rssm = RSSM(action_dim, self.encoder.out_dim, model)
+        self.reward_head = ScalarHead(feat, model, twohot=self.v3)
+        self.cont_head = None if self.cfg.recon_only else mlp(
+            feat, 1, model.units, model.layers, model.norm, model.act)
+        self.obs_shape, self.obs_dtype, self.action_dim = tuple(obs_shape), obs_dtype, action_dim
+
+    def reward_target(self, reward: torch.Tensor) -> torch.Tensor:
+        return reward if self.v3 else torch.tanh(reward)  # dreamerv2 clips rewards with tanh
+
+    def cont(self, feat: torch.Tensor) -> torch.Tensor:
+        """Probability that the state is not terminal, [*]."""
+        if self.cont_head is None:
+            return torch.ones(feat.shape[:-1], device=feat.device)
+        return torch.sigmoid(self.cont_head(feat).squeeze(-1))
+
+    def check_batch(self, batch: dict[str, torch.Tensor]) -> None:
+        missing = [k for k in BATCH_FIELDS if k not in batch]
+        if missing:
+            raise ValueError(f"batch: missing fields {missing}; the model needs {list(BATCH_FIELDS)}")
+        b, t = batch["reward"].shape[:2]
+        expected = {"obs": (b, t, *self.obs_shape), "action": (b, t, self.action_dim),
+                    "reward": (b, t), "is_first": (b, t), "is_terminal": (b, t)}
+        for name, shape in expected.items():
+            if tuple(batch[name].shape) != shape:
+                raise ValueError(f"batch['{name}']: shape {list(batch[name].shape)}, the model "
+                                 f"expects {list(shape)} (B={b}, T={t})")
+
+    def loss(self, batch: dict[str, torch.Tensor], state: dict | None = None
+             ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """(scalar loss, metrics, posterior states [B, T, ...])."""
+        self.check_batch(batch)
+        mask = batch["valid"].float() if "valid" in batch else torch.ones_like(batch["reward"])
+        embed = self.encoder(batch["obs"])
+        post, prior = self.rssm.observe(embed, batch["action"].float(), batch["is_first"], state)
+        feat = self.rssm.feat(post)
+        recon = masked_mean(self.decoder.loss(feat, batch["obs"]), mask)
+        head_feat = feat.detach() if self.cfg.recon_only else feat
+        reward = masked_mean(self.reward_head.loss(
+            head_feat, self.reward_target(batch["reward"].float())), mask)
+        loss = recon + self.cfg.reward_scale * reward
+        metrics = {"recon_loss": recon, "reward_loss": reward}
+        if self.cont_head is not None:
+            target = 1.0 - batch["is_terminal"].float()
+            cont = masked_mean(F.binary_cross_entropy_with_logits(
+                self.cont_head(feat).squeeze(-1), target, reduction="none"), mask)
+            loss = loss + self.cfg.cont_scale * cont
+            metrics["cont_loss"] = cont
+        if self.v3:
+            kl_loss, kl = kl_loss_v3(post["logits"], prior["logits"], self.cfg.kl_free,
+                                     self.cfg.kl_dyn, self.cfg.kl_rep, mask=mask)
+        else:
+            kl_loss, kl = kl_loss_v2(post["logits"], prior["logits"], self.cfg.kl_balance,
+                                     self.cfg.kl_free, mask=mask)
+        loss = loss + self.cfg.kl_scale * kl_loss
+        metrics.update(kl_loss=kl_loss, kl=masked_mean(kl, mask),
+                       post_entropy=masked_mean(_entropy(post["logits"]), mask),
+                       prior_entropy=masked_mean(_entropy(prior["logits"]), mask))
+        return loss, metrics, post
+
+
+def _entropy(logits: torch.Tensor) -> torch.Tensor:
+    """Entropy of [*, S, C] categoricals, summed over S -> [*]."""
+    logp = logits.log_softmax(-1)
+    return -(logp.exp() * logp).sum((-2, -1))
