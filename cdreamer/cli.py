@@ -4,6 +4,7 @@ import sys
 
 COMMANDS = {
     "replay-server": ("replay_server.cli", "run the standalone replay server"),
+    "learner": ("learner.cli", "train the Dreamer learner from a replay server"),
 }
 
 

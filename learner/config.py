@@ -59,8 +59,11 @@ def _coerce(default, value, path: str):
         if not (isinstance(default, bool) and isinstance(value, bool)):
             raise ValueError(f"{path}: expected {type(default).__name__}, got {value!r}")
         return value
-    if isinstance(default, float) and isinstance(value, int):
-        return float(value)
+    if isinstance(default, float) and isinstance(value, (int, str)):
+        try:  # YAML reads 1e-3 (no dot) as a string
+            return float(value)
+        except ValueError:
+            pass
     if not isinstance(value, type(default)):
         raise ValueError(f"{path}: expected {type(default).__name__}, got {value!r}")
     return value

@@ -1,0 +1,242 @@
+"""`python -m learner.bench [--preset tiny|XS|S] [--algo dreamerv2|dreamerv3]
+[--obs pixels|symbolic] [--updates N] [--out PATH] [--profile]`.
+
+Seconds per `Agent.train` update (world model + actor-critic), with and without Plan2Explore,
+on random batches of 16 x 64 made once up front, 2 threads, CPU, fixed seeds. The machine is
+shared and noisy, so the headline figure is a ratio against a naive reference measured in the
+same run: a plain `nn.GRUCell` RSSM of the same sizes with the model's encoder and decoder,
+doing only the world-model update (KL + reconstruction, one Adam step). The reference runs
+first and last; the ratios use the mean of its two medians and `naive_drift` shows how much
+the machine changed in between.
+
+Every configuration runs in a fresh subprocess, so its peak memory (the RSS high-water mark
+from getrusage) is its own. tracemalloc would miss it: tensors are allocated by torch's C++
+allocator, not through Python's. `rss_base_mb` is the mark after imports and batches, before
+the model is built.
+
+`--profile` instead prints the top ops of one update (torch.profiler, self CPU time) and the
+learner functions by cumulative time (cProfile).
+"""
+
+import argparse
+import cProfile
+import datetime
+import json
+import platform
+import pstats
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from learner.agent import Agent
+from learner.config import load
+from learner.nets import ACTIVATIONS, make_encoder_decoder
+
+ROOT = Path(__file__).resolve().parents[1]
+BATCH, LENGTH, ACTIONS, THREADS, SEED = 16, 64, 7, 2, 0
+OBS = {"pixels": ((64, 64, 3), 256), "symbolic": ((7, 7, 3), 11)}  # shape, values < high
+RUNS = ("naive", "full", "p2e", "naive")
+SHEEPRL_XS_PIXELS_S = 7.5  # sheeprl 0.8.4, DreamerV3 XS, 64x64 pixels, 16 x 64, these 2 cores
+
+
+def make_config(preset: str, algo: str, p2e: bool):
+    return load([algo, preset] + (["p2e"] if p2e else []),
+                [f"batch_size={BATCH}", f"batch_length={LENGTH}"])
+
+
+def make_batch(obs: str, gen: torch.Generator) -> dict[str, torch.Tensor]:
+    shape, high = OBS[obs]
+    is_first = torch.zeros(BATCH, LENGTH, dtype=torch.bool)
+    is_first[:, 0] = True
+    action = F.one_hot(torch.randint(0, ACTIONS, (BATCH, LENGTH), generator=gen), ACTIONS)
+    return {"obs": torch.randint(0, high, (BATCH, LENGTH, *shape), generator=gen,
+                                 dtype=torch.uint8),
+            "action": action.float(), "reward": torch.randn(BATCH, LENGTH, generator=gen),
+            "is_first": is_first, "is_terminal": torch.zeros(BATCH, LENGTH, dtype=torch.bool),
+            "valid": torch.ones(BATCH, LENGTH, dtype=torch.bool)}
+
+
+class NaiveWorldModel(nn.Module):
+    """What a straightforward implementation costs: GRUCell RSSM, a Python loop over time,
+    posterior and prior per step, straight-through samples, KL + reconstruction, Adam."""
+
+    def __init__(self, obs: str, config):
+        super().__init__()
+        m, act = config.model, ACTIVATIONS[config.model.act]
+        self.stoch, self.classes = m.stoch, m.classes
+        latent = m.stoch * m.classes
+        self.encoder, self.decoder = make_encoder_decoder(OBS[obs][0], "uint8", m.deter + latent, m)
+        self.img_in = nn.Sequential(nn.Linear(latent + ACTIONS, m.units), act())
+        self.gru = nn.GRUCell(m.units, m.deter)
+        self.prior = nn.Sequential(nn.Linear(m.deter, m.units), act(), nn.Linear(m.units, latent))
+        self.post = nn.Sequential(nn.Linear(m.deter + self.encoder.out_dim, m.units), act(),
+                                  nn.Linear(m.units, latent))
+        self.optimizer = torch.optim.Adam(self.parameters(), config.world_model.lr,
+                                          eps=config.world_model.eps)
+
+    def sample(self, logits: torch.Tensor) -> torch.Tensor:
+        probs = logits.unflatten(-1, (self.stoch, self.classes)).softmax(-1)
+        index = torch.multinomial(probs.detach().flatten(0, 1), 1).squeeze(-1)
+        onehot = F.one_hot(index, self.classes).float().view_as(probs)
+        return (onehot + (probs - probs.detach())).flatten(1)
+
+    def train_step(self, batch: dict[str, torch.Tensor]) -> float:
+        embed = self.encoder(batch["obs"])
+        h = embed.new_zeros(BATCH, self.gru.hidden_size)
+        z = embed.new_zeros(BATCH, self.stoch * self.classes)
+        feats, posts, priors = [], [], []
+        for t in range(LENGTH):
+            keep = (~batch["is_first"][:, t]).float().unsqueeze(-1)
+            h, z = h * keep, z * keep
+            h = self.gru(self.img_in(torch.cat([z, batch["action"][:, t] * keep], -1)), h)
+            priors.append(self.prior(h))
+            posts.append(self.post(torch.cat([h, embed[:, t]], -1)))
+            z = self.sample(posts[-1])
+            feats.append(torch.cat([h, z], -1))
+        post, prior = (torch.stack(x, 1).unflatten(-1, (self.stoch, self.classes)).log_softmax(-1)
+                       for x in (posts, priors))
+        kl = (post.exp() * (post - prior)).sum((-2, -1)).mean()
+        loss = self.decoder.loss(torch.stack(feats, 1), batch["obs"]).mean() + kl
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        return float(loss)
+
+
+def max_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+
+
+def batches(obs: str) -> list[dict[str, torch.Tensor]]:
+    """Two fixed random batches (updates alternate between them); also sets threads and seed."""
+    torch.set_num_threads(THREADS)
+    torch.manual_seed(SEED)
+    gen = torch.Generator().manual_seed(SEED)
+    return [make_batch(obs, gen) for _ in range(2)]
+
+
+def build(args, run: str):
+    """(update function, parameter counts per part)."""
+    config = make_config(args.preset, args.algo, run == "p2e")
+    if run == "naive":
+        model = NaiveWorldModel(args.obs, config)
+        return model.train_step, {"world_model": sum(p.numel() for p in model.parameters())}
+    agent = Agent(OBS[args.obs][0], "uint8", ACTIONS, config)
+    return agent.train, agent.num_parameters()
+
+
+def worker(args) -> dict:
+    """One configuration, in this (fresh) process: times of the updates after warm-up."""
+    data = batches(args.obs)
+    base = max_rss_mb()
+    step, params = build(args, args.worker)
+    times = []
+    for i in range(args.warmup + args.updates):
+        start = time.perf_counter()
+        step(data[i % 2])
+        if i >= args.warmup:
+            times.append(time.perf_counter() - start)
+    q1, median, q3 = statistics.quantiles(times, n=4, method="inclusive")
+    return {"run": args.worker, "median_s": median, "iqr_s": q3 - q1, "times_s": times,
+            "params": {**params, "total": sum(params.values())},
+            "rss_base_mb": base, "rss_peak_mb": max_rss_mb()}
+
+
+def profile(args) -> None:
+    """One full update after a warm-up: top ops by self CPU time, learner functions by time."""
+    data = batches(args.obs)
+    step, _ = build(args, "full")
+    step(data[0])
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU],
+                                record_shapes=True) as prof:
+        step(data[1])
+    for by_shape in (False, True):
+        print(prof.key_averages(group_by_input_shape=by_shape).table(
+            sort_by="self_cpu_time_total", row_limit=15, max_name_column_width=40,
+            max_shapes_column_width=60))
+    calls = cProfile.Profile()
+    calls.runcall(step, data[0])
+    pstats.Stats(calls).sort_stats("cumulative").print_stats(r"learner/(?!bench)", 15)
+
+
+def bench(args) -> dict:
+    common = ["--preset", args.preset, "--algo", args.algo, "--obs", args.obs,
+              "--updates", str(args.updates), "--warmup", str(args.warmup)]
+    runs = []
+    for run in RUNS:
+        out = subprocess.run([sys.executable, "-m", "learner.bench", *common, "--worker", run],
+                             cwd=ROOT, check=True, stdout=subprocess.PIPE, text=True).stdout
+        runs.append(json.loads(out.splitlines()[-1]))
+        print(f"  {run}: {runs[-1]['median_s']:.3f} s", file=sys.stderr, flush=True)
+    medians = {r["run"]: r["median_s"] for r in runs[1:-1]}
+    naive = statistics.mean([runs[0]["median_s"], runs[-1]["median_s"]])
+    result = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
+              "torch": torch.__version__, "python": platform.python_version(),
+              "preset": args.preset, "algo": args.algo, "obs": args.obs,
+              "batch": [BATCH, LENGTH], "threads": THREADS, "warmup": args.warmup,
+              "updates": args.updates, "runs": runs, "naive_wm_only_s": naive,
+              "naive_drift": runs[-1]["median_s"] / runs[0]["median_s"],
+              "full_over_naive": medians["full"] / naive, "p2e_over_naive": medians["p2e"] / naive,
+              "target_full_over_naive": 1.0}
+    if (args.preset, args.algo, args.obs) == ("XS", "dreamerv3", "pixels"):
+        result.update({"sheeprl_0.8.4_s": SHEEPRL_XS_PIXELS_S, "target_full_over_sheeprl": 0.5,
+                       "full_over_sheeprl": medians["full"] / SHEEPRL_XS_PIXELS_S})
+    return result
+
+
+def report(result: dict) -> None:
+    print(f"learner bench: {result['preset']} {result['algo']} {result['obs']}, batch "
+          f"{BATCH} x {LENGTH}, {THREADS} threads, {result['warmup']} warm-up + "
+          f"{result['updates']} timed updates, torch {result['torch']}")
+    print(f"{'run':<6} {'median s':>9} {'IQR s':>7} {'peak RSS MB':>12} {'base MB':>8} "
+          f"{'params':>11}")
+    for r in result["runs"]:
+        print(f"{r['run']:<6} {r['median_s']:>9.3f} {r['iqr_s']:>7.3f} {r['rss_peak_mb']:>12.0f} "
+              f"{r['rss_base_mb']:>8.0f} {r['params']['total']:>11,}")
+    for r in result["runs"][1:3]:
+        print(f"params {r['run']}: " + ", ".join(f"{k} {v:,}" for k, v in r["params"].items()))
+    print(f"full / naive_wm_only   {result['full_over_naive']:.2f}  (target <= 1.0)")
+    print(f"p2e / naive_wm_only    {result['p2e_over_naive']:.2f}")
+    print(f"naive drift last/first {result['naive_drift']:.2f}")
+    if "full_over_sheeprl" in result:
+        print(f"full / sheeprl 0.8.4 ({SHEEPRL_XS_PIXELS_S} s)  {result['full_over_sheeprl']:.2f}"
+              f"  (target <= 0.5)")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m learner.bench", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", default="XS", choices=("tiny", "XS", "S"))
+    parser.add_argument("--algo", default="dreamerv3", choices=("dreamerv2", "dreamerv3"))
+    parser.add_argument("--obs", default="pixels", choices=tuple(OBS))
+    parser.add_argument("--updates", type=int, help="timed updates (5; tiny: 20)")
+    parser.add_argument("--warmup", type=int, help="untimed updates first (1; tiny: 3)")
+    parser.add_argument("--out", type=Path, help="docs/bench/learner_<preset>_<algo>_<obs>.json")
+    parser.add_argument("--profile", action="store_true", help="profile one update instead")
+    parser.add_argument("--worker", choices=sorted(set(RUNS)), help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    tiny = args.preset == "tiny"
+    args.updates = args.updates or (20 if tiny else 5)
+    args.warmup = (3 if tiny else 1) if args.warmup is None else args.warmup
+    if args.worker:
+        print(json.dumps(worker(args)))
+    elif args.profile:
+        profile(args)
+    else:
+        result = bench(args)
+        report(result)
+        out = args.out or ROOT / f"docs/bench/learner_{args.preset}_{args.algo}_{args.obs}.json"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

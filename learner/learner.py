@@ -1,0 +1,210 @@
+"""The learner process: replay batches in, updates, policy weights and checkpoints out.
+
+    learner = Learner(config, run_dir, "127.0.0.1:50051")
+    learner.run(max_updates=1000)
+
+Runs as a plain process (`python -m learner`) or inside a Ray actor (issue 4). Updates are
+paced against the env steps the replay server has received: at most
+`train_ratio / (B * T)` updates per inserted step, so the replay ratio does not depend on
+machine speed. Policy weights go to a publisher every `publish_every` updates with a
+monotonically increasing version; checkpoints hold model, optimisers, counters and RNGs.
+"""
+
+import json
+import logging
+import os
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from pathlib import Path
+
+import grpc
+import numpy as np
+import torch
+
+from learner.agent import Agent
+from learner.config import Config
+from replay_server.client import ReplayClient
+
+log = logging.getLogger("learner")
+KEEP_CHECKPOINTS = 2
+
+
+class FilePublisher:
+    """Writes the acting weights to DIR/policy.pt atomically: {"version", "state"}."""
+
+    def __init__(self, directory: Path):
+        self.path = Path(directory) / "policy.pt"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+
+    def __call__(self, version: int, state: dict[str, torch.Tensor]) -> None:
+        tmp = self.path.with_suffix(".tmp")
+        torch.save({"version": version, "state": state}, tmp)
+        os.replace(tmp, self.path)
+
+
+def batch_spec(signature: dict) -> tuple[tuple[int, ...], str, int]:
+    """(obs shape, obs dtype, action dim) from a replay server's signature, checked."""
+    needed = ("obs", "action", "reward", "is_first", "is_terminal")
+    missing = [k for k in needed if k not in signature]
+    if missing:
+        raise ValueError(f"replay signature: missing fields {missing}; the learner needs {list(needed)}")
+    action = signature["action"]
+    if len(action.shape) != 1 or not action.dtype.startswith("float"):
+        raise ValueError(f"replay signature: 'action' must be float [A] one-hot per step, "
+                         f"got {action.dtype} {list(action.shape)}")
+    return signature["obs"].shape, signature["obs"].dtype, action.shape[0]
+
+
+class Learner:
+    def __init__(self, config: Config, run_dir: str | Path, replay_address: str,
+                 token: str | None = None, publisher: Callable | None = None,
+                 connect_timeout: float = 30.0):
+        self.config, self.run_dir = config, Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "learner_config.json").write_text(json.dumps(config.to_dict(), indent=2))
+        torch.manual_seed(config.seed)
+        np.random.seed(config.seed)
+        self.device = torch.device(config.device)
+        self.replay = ReplayClient(replay_address, token=token)
+        try:
+            self.replay.wait_ready(connect_timeout)
+            signature = self._wait_for_signature(connect_timeout)
+        except (TimeoutError, grpc.RpcError) as e:
+            raise ConnectionError(f"replay server at {replay_address} unreachable: {e}") from None
+        obs_shape, obs_dtype, action_dim = batch_spec(signature)
+        self.agent = Agent(obs_shape, obs_dtype, action_dim, config).to(self.device)
+        if config.compile:
+            for module in (self.agent.world_model.encoder, self.agent.world_model.decoder):
+                module.compile()  # in place: state_dict keys and loaded weights stay the module's
+        self.publish = publisher or FilePublisher(self.run_dir / "weights")
+        self.counters = {"updates": 0, "version": 0, "replayed_steps": 0}
+        self.checkpoints = self.run_dir / "checkpoints"
+        self.checkpoints.mkdir(exist_ok=True)
+        self._resume()
+        log.info("parameters: %s", self.agent.num_parameters())
+
+    def _wait_for_signature(self, timeout: float) -> dict:
+        end = time.monotonic() + timeout
+        while not (signature := self.replay.info()["signature"]):
+            if time.monotonic() > end:
+                raise TimeoutError("no episodes (and so no signature) arrived in time")
+            time.sleep(0.2)
+        return signature
+
+    # ----- the loop
+
+    def run(self, max_updates: int | None = None, should_stop: Callable[[], bool] = lambda: False
+            ) -> dict[str, float]:
+        """Trains until max_updates (total, across resumes) or should_stop(); returns the last
+        logged window's metrics."""
+        cfg, lcfg = self.config, self.config.learner
+        steps_per_batch = cfg.batch_size * cfg.batch_length
+        window, last = defaultdict(list), {}
+        window_start, waited = time.monotonic(), 0.0
+        with self.replay.sample(cfg.batch_size, cfg.batch_length, prefetch=lcfg.prefetch) as batches:
+            while not should_stop() and (max_updates is None or self.counters["updates"] < max_updates):
+                t0 = time.monotonic()
+                env_steps = self._wait_for_ratio(steps_per_batch, should_stop)
+                if env_steps is None:
+                    break
+                batch = self._to_device(next(batches))
+                waited += time.monotonic() - t0
+                metrics = self._train(batch)
+                self.counters["updates"] += 1
+                self.counters["replayed_steps"] += steps_per_batch
+                for k, v in metrics.items():
+                    window[k].append(v)
+                updates = self.counters["updates"]
+                if updates % lcfg.publish_every == 0:
+                    self.publish_weights()
+                if updates % lcfg.checkpoint_every == 0:
+                    self.save_checkpoint()
+                if updates % lcfg.log_every == 0:
+                    elapsed = time.monotonic() - window_start
+                    last = {k: float(np.mean(v)) for k, v in window.items()}
+                    last.update(updates_per_s=len(window["world_model_loss"]) / elapsed,
+                                replay_wait_fraction=waited / elapsed,
+                                train_ratio=self.counters["replayed_steps"] / max(env_steps, 1))
+                    self._log(last)
+                    window, window_start, waited = defaultdict(list), time.monotonic(), 0.0
+        self.save_checkpoint()
+        return last
+
+    def _wait_for_ratio(self, steps_per_batch: int, should_stop) -> int | None:
+        """Blocks until one more update keeps replayed <= train_ratio x env steps received;
+        returns the env steps received (None if asked to stop while waiting)."""
+        while True:
+            env_steps = self.replay.info()["steps_received"]
+            if self.counters["replayed_steps"] + steps_per_batch <= self.config.train_ratio * env_steps:
+                return env_steps
+            if should_stop():
+                return None
+            time.sleep(0.05)
+
+    def _to_device(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        return {k: torch.tensor(v, device=self.device) for k, v in batch.items()}
+
+    def _train(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        autocast = self.config.precision == "bf16" and self.device.type == "cuda"
+        with torch.autocast("cuda", torch.bfloat16, enabled=autocast):
+            try:
+                return self.agent.train(batch)
+            except FloatingPointError as e:
+                last = self._checkpoint_paths()[-1:] or ["none yet"]
+                raise FloatingPointError(f"{e}; the last finite checkpoint is {last[0]}") from None
+
+    def _log(self, metrics: dict[str, float]) -> None:
+        record = {"kind": "train", "updates": self.counters["updates"],
+                  "version": self.counters["version"], **metrics}
+        with open(self.run_dir / "learner_metrics.jsonl", "a") as f:
+            f.write(json.dumps(record) + "\n")
+        log.info("update %d: wm %.3f, imagined return %.3f, %.2f updates/s", record["updates"],
+                 metrics.get("world_model_loss", float("nan")),
+                 metrics.get("task_imagined_return", float("nan")), metrics["updates_per_s"])
+
+    # ----- weights and checkpoints
+
+    def acting_weights(self) -> dict[str, torch.Tensor]:
+        return {k: v.detach().cpu().clone() for k, v in self.agent.policy().state_dict().items()}
+
+    def publish_weights(self) -> int:
+        self.counters["version"] += 1
+        self.publish(self.counters["version"], self.acting_weights())
+        return self.counters["version"]
+
+    def task_boundary(self) -> None:
+        """The orchestrator's signal that the task changed (only the L2 baseline uses it)."""
+        self.agent.task_boundary()
+
+    def _checkpoint_paths(self) -> list[Path]:
+        return sorted(self.checkpoints.glob("learner-*.pt"))
+
+    def save_checkpoint(self) -> Path:
+        path = self.checkpoints / f"learner-{self.counters['updates']:09d}.pt"
+        tmp = path.with_suffix(".tmp")
+        torch.save({"agent": self.agent.state_dict(),
+                    "optimizers": {k: o.state_dict() for k, o in self.agent.optimizers.items()},
+                    "anchor": self.agent.anchor, "counters": dict(self.counters),
+                    "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state()}, tmp)
+        os.replace(tmp, path)
+        for old in self._checkpoint_paths()[:-KEEP_CHECKPOINTS]:
+            old.unlink()
+        return path
+
+    def _resume(self) -> None:
+        paths = self._checkpoint_paths()
+        if not paths:
+            return
+        state = torch.load(paths[-1], map_location=self.device, weights_only=False)
+        self.agent.load_state_dict(state["agent"])
+        for name, optimizer in self.agent.optimizers.items():
+            optimizer.load_state_dict(state["optimizers"][name])
+        self.agent.anchor = state["anchor"]
+        self.counters.update(state["counters"])
+        torch.set_rng_state(state["torch_rng"])
+        np.random.set_state(state["numpy_rng"])
+        log.info("resumed from %s at update %d", paths[-1], self.counters["updates"])
+
+    def close(self) -> None:
+        self.replay.close()
