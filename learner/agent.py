@@ -5,8 +5,6 @@ imagination from every valid posterior state of the batch. `Policy` is the actin
 (encoder, RSSM, actor) with explicit recurrent state, for actor workers.
 """
 
-import math
-
 import torch
 from torch import nn
 
@@ -110,11 +108,7 @@ class Agent(nn.Module):
                 behavior.critic)
             behavior.update_slow_critic()
         self.updates += 1
-        out = {k: float(v.detach()) for k, v in metrics.items()}
-        bad = [k for k, v in out.items() if not math.isfinite(v)]
-        if bad:
-            raise FloatingPointError(f"non-finite losses at update {int(self.updates)}: {bad}")
-        return out
+        return {k: float(v.detach()) for k, v in metrics.items()}
 
     def _behaviors(self):
         """(name, actor-critic, reward_fn) for each policy being trained this step."""
@@ -131,6 +125,8 @@ class Agent(nn.Module):
                 ("explore", self.explore_behavior, intrinsic)]
 
     def _step(self, name: str, loss: torch.Tensor, module: nn.Module) -> torch.Tensor:
+        if not torch.isfinite(loss):  # before the step, so no weight is ever made non-finite
+            raise FloatingPointError(f"non-finite {name} loss at update {int(self.updates)}")
         optimizer = self.optimizers[name]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -20,6 +20,8 @@ def main(argv: list[str] | None = None) -> None:
                    help="dotted overrides, e.g. behavior.horizon=10")
     p.add_argument("--updates", type=int, help="stop after this many updates in total")
     p.add_argument("--token", help="the replay server's bearer token")
+    p.add_argument("--connect-timeout", type=float, default=30.0,
+                   help="seconds to wait for the replay server and its first episodes")
     p.add_argument("--log-level", default="INFO")
     args = p.parse_args(argv)
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
@@ -29,7 +31,8 @@ def main(argv: list[str] | None = None) -> None:
         signal.signal(sig, lambda *_: stop.set())
     try:
         config = load(args.preset, args.overrides)
-        learner = Learner(config, args.run_dir, args.replay, token=args.token)
+        learner = Learner(config, args.run_dir, args.replay, token=args.token,
+                          connect_timeout=args.connect_timeout)
     except (ValueError, ConnectionError) as e:
         p.error(str(e))
     learner.run(args.updates, should_stop=stop.is_set)

@@ -8,7 +8,7 @@ defaults:
   algo: dreamerv2          # loss details: dreamerv2 | dreamerv3
   batch_size: 16
   batch_length: 50
-  train_ratio: 80          # replayed steps per inserted env step (paper: 16 x 50 per 10 steps)
+  train_ratio: 80.0        # replayed steps per inserted env step (paper: 16 x 50 per 10 steps)
   model:
     deter: 1024            # GRU units
     stoch: 32              # categorical latents ...
