@@ -9,16 +9,21 @@ import torch
 from torch import nn
 
 from learner.behavior import ActorCritic, Plan2Explore
+from learner.maths import disagreement
 from learner.world_model import WorldModel
 
 
 class Policy(nn.Module):
-    """policy(state, obs, is_first) -> (state, action); state = (latent, previous action)."""
+    """policy(state, obs, is_first) -> (state, action); state = (latent, previous action).
 
-    def __init__(self, world_model: WorldModel, actor_critic: ActorCritic):
+    With Plan2Explore it also carries the ensemble, so an actor can score each finished
+    episode once for uncertainty sampling (`score`)."""
+
+    def __init__(self, world_model: WorldModel, actor_critic: ActorCritic,
+                 ensemble: Plan2Explore | None = None):
         super().__init__()
         self.encoder, self.rssm = world_model.encoder, world_model.rssm
-        self.actor = actor_critic
+        self.actor, self.ensemble = actor_critic, ensemble
 
     def initial(self, batch: int) -> tuple[dict, torch.Tensor]:
         latent = self.rssm.initial(batch)
@@ -34,6 +39,19 @@ class Policy(nn.Module):
         post = self.rssm.obs_step(prior, self.rssm.obs_embed(self.encoder(obs)))
         action = self.actor.act(self.rssm.feat(post), sample)
         return (post, action), action
+
+
+    @torch.inference_mode()
+    def score(self, obs: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor) -> float:
+        """An episode's (obs [T, ...], action [T, A], is_first [T]) ensemble disagreement,
+        summed over its transitions and divided by their number."""
+        if self.ensemble is None:
+            raise ValueError("score: the policy has no Plan2Explore ensemble (plan2explore.enabled)")
+        if len(obs) < 2:
+            return 0.0
+        post, _ = self.rssm.observe(self.encoder(obs[None]), action[None].float(), is_first[None])
+        feat = self.rssm.feat(post)[0]
+        return float(disagreement(self.ensemble(feat[:-1], action[1:].float())).mean())
 
 
 def _adam(params, lr: float, eps: float) -> torch.optim.Adam:
@@ -70,7 +88,7 @@ class Agent(nn.Module):
         return self.explore_behavior or self.task_behavior
 
     def policy(self) -> Policy:
-        return Policy(self.world_model, self.acting_behavior())
+        return Policy(self.world_model, self.acting_behavior(), self.explore)
 
     def num_parameters(self) -> dict[str, int]:
         parts = {"world_model": self.world_model, "task_behavior": self.task_behavior,

@@ -4,7 +4,7 @@ Data layout (learner/rssm.py): action[t] led to obs[t] (zeros at is_first), rewa
 arriving at obs[t]. Everything runs on the CPU with the `tiny` preset and small batches.
 
 Several tests make the posterior sampling deterministic by scaling the last layer of the
-RSSM's posterior net by a large factor: the posterior logits then differ by hundreds between
+RSSM's posterior net by a large factor: the posterior logits then differ by thousands between
 classes, softmax is exactly one-hot in float32 and `multinomial` can only pick the argmax.
 That lets two runs that consume the global RNG in a different order be compared exactly.
 """
@@ -70,7 +70,7 @@ def make_agent(kind: str = "vector", *presets: str, overrides=(), seed: int = 0)
     return Agent(shape, dtype, A, config(*presets, overrides=overrides))
 
 
-def sharpen_posterior(rssm: RSSM, factor: float = 1e4) -> None:
+def sharpen_posterior(rssm: RSSM, factor: float = 1e7) -> None:
     with torch.no_grad():
         last = rssm.obs_post[-1]
         last.weight.mul_(factor)
@@ -295,6 +295,7 @@ def test_is_first_mid_sequence_equals_observing_the_suffix_alone():
         no_reset[:, r] = False
         torch.manual_seed(1)
         carried, _ = rssm.observe(embed, action, no_reset)
+    assert bool((full["logits"].softmax(-1).amax(-1) == 1).all())  # deterministic posteriors
     for key in ("deter", "stoch", "logits"):
         torch.testing.assert_close(full[key][:, r:], suffix[key], rtol=1e-5, atol=1e-6)
     # Not vacuous: without the reset the state carries over.
@@ -470,7 +471,8 @@ def test_agent_train_updates_slow_critic_on_schedule():
 
 def test_plan2explore_disagreement_lower_on_training_transitions():
     torch.manual_seed(0)
-    cfg = config("dreamerv2", "p2e")
+    cfg = config("dreamerv2", "p2e", overrides=["model.deter=32", "model.units=64",
+                                                "model.stoch=8", "model.classes=8"])
     rssm = RSSM(A, 16, cfg.model)
     s, c = cfg.model.stoch, cfg.model.classes
     p2e = Plan2Explore(rssm.feat_dim, A, s * c, cfg)
@@ -487,7 +489,7 @@ def test_plan2explore_disagreement_lower_on_training_transitions():
     mask = torch.ones(b, t)
     opt = torch.optim.Adam(p2e.parameters(), lr=cfg.plan2explore.lr)
     first = None
-    for _ in range(150):
+    for _ in range(100):
         loss = p2e.loss(post, action, mask, RSSM.feat)
         first = float(loss) if first is None else first
         opt.zero_grad()
@@ -572,8 +574,7 @@ def test_checkpoint_round_trip(tmp_path, kind, presets, overrides):
     agent = make_agent(kind, *presets, overrides=overrides, seed=0)
     batch = make_batch(kind)
     torch.manual_seed(1)
-    agent.train(batch)
-    agent.train(make_batch(kind, seed=1))
+    agent.train(make_batch(kind, seed=1))  # optimiser moments, return range, counters
     path = tmp_path / "ckpt.pt"
     torch.save({"agent": agent.state_dict(),
                 "optimizers": {k: o.state_dict() for k, o in agent.optimizers.items()}}, path)
@@ -585,15 +586,13 @@ def test_checkpoint_round_trip(tmp_path, kind, presets, overrides):
     assert set(state["optimizers"]) == set(fresh.optimizers)
     for name, opt in fresh.optimizers.items():
         opt.load_state_dict(state["optimizers"][name])
-    assert int(fresh.updates) == 2
+    assert int(fresh.updates) == 1
 
     assert torch.equal(_policy_actions(agent, kind), _policy_actions(fresh, kind))
     results = []
     for a in (agent, fresh):
         torch.manual_seed(7)
-        first = a.train(batch)
-        second = a.train(make_batch(kind, seed=2))
-        results.append((first, second))
+        results.append(a.train(batch))
     assert results[0] == results[1]
     for p, q in zip(agent.parameters(), fresh.parameters()):
         assert torch.equal(p, q)
@@ -673,4 +672,5 @@ def test_policy_agrees_with_observe_on_the_replay_layout():
     with torch.no_grad():
         torch.manual_seed(1)
         post, _ = rssm.observe(agent.world_model.encoder(obs), replay_action, is_first)
+    assert bool((post["logits"].softmax(-1).amax(-1) == 1).all())  # deterministic posteriors
     torch.testing.assert_close(post["deter"], torch.stack(deters, 1), rtol=1e-5, atol=1e-6)

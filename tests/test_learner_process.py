@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from learner.agent import Agent
 from learner.config import load
 from learner.learner import Learner
 from tests.conftest import make_episode
@@ -113,3 +114,14 @@ def test_cli_reports_an_unreachable_server_in_one_line(tmp_path):
                             timeout=120)
     assert result.returncode == 2 and "unreachable" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_policy_scores_episodes_by_disagreement_once(tmp_path):
+    config = load(["dreamerv2", "tiny", "p2e"], TINY)
+    agent = Agent((7, 7, 3), "uint8", 3, config)
+    data = {k: torch.as_tensor(v) for k, v in episode(12, np.random.default_rng(2)).items()}
+    score = agent.policy().score(data["obs"], data["action"], data["is_first"])
+    assert math.isfinite(score) and score > 0
+    with pytest.raises(ValueError, match="no Plan2Explore ensemble"):
+        Agent((7, 7, 3), "uint8", 3, load(["dreamerv2", "tiny"], TINY)).policy().score(
+            data["obs"], data["action"], data["is_first"])
