@@ -1,6 +1,6 @@
 """The agent: world model, actor-critic(s), Plan2Explore, optimisers, and one training step.
 
-`Agent.train(batch)` reads top to bottom: world model, ensemble, then each actor-critic in
+`Agent.update(batch)` reads top to bottom: world model, ensemble, then each actor-critic in
 imagination from every valid posterior state of the batch. `Policy` is the acting part
 (encoder, RSSM, actor) with explicit recurrent state, for actor workers.
 """
@@ -97,20 +97,22 @@ class Agent(nn.Module):
 
     # ----- the training step
 
-    def train(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        """One training step on a replay batch; returns its metrics."""
         metrics = {}
         wm_loss, wm_metrics, post = self.world_model.loss(batch)
         wm_loss = wm_loss + self._l2("world_model.")
         metrics.update(wm_metrics, world_model_loss=wm_loss,
                        world_model_grad_norm=self._step("world_model", wm_loss, self.world_model))
 
-        mask = batch["valid"].float() if "valid" in batch else torch.ones_like(batch["reward"])
+        mask = batch["valid"].bool() if "valid" in batch else torch.ones_like(batch["is_first"]).bool()
         if self.explore is not None:
-            loss = self.explore.loss(post, batch["action"].float(), mask, self.world_model.rssm.feat)
+            loss = self.explore.loss(post, batch["action"].float(), mask & ~batch["is_first"],
+                                     self.world_model.rssm.feat)
             metrics.update(ensemble_loss=loss,
                            ensemble_grad_norm=self._step("ensemble", loss, self.explore))
 
-        keep = mask.reshape(-1).bool()
+        keep = mask.reshape(-1)
         start = {k: v.detach().flatten(0, 1)[keep] for k, v in post.items()}
         start_cont = 1.0 - batch["is_terminal"].float().reshape(-1)[keep]
         for name, behavior, reward_fn in self._behaviors():

@@ -116,12 +116,13 @@ class Plan2Explore(nn.Module):
 
     def loss(self, post: dict[str, torch.Tensor], action: torch.Tensor, mask: torch.Tensor,
              feat_fn: Callable) -> torch.Tensor:
-        """MSE of predicting stoch[t+1] from (feat[t], action[t+1]) on [B, T] posteriors."""
+        """MSE of predicting stoch[t+1] from (feat[t], action[t+1]) on [B, T] posteriors;
+        mask [B, T] bool marks the steps t+1 that may be predicted (valid, not a reset)."""
         feat = feat_fn(post).detach()
         target = post["stoch"].flatten(-2).detach()
         pred = self(feat[:, :-1], action[:, 1:])
         error = (pred - target[:, 1:]).pow(2).mean(-1)  # [K, B, T-1]
-        both = (mask[:, 1:] * mask[:, :-1]).unsqueeze(0)
+        both = mask[:, 1:].float().unsqueeze(0)
         return (error * both).sum() / (both.sum() * self.members).clamp(min=1)
 
     def intrinsic(self, feat: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:

@@ -5,14 +5,13 @@ Seconds per `Agent.train` update (world model + actor-critic), with and without 
 on random batches of 16 x 64 made once up front, 2 threads, CPU, fixed seeds. The machine is
 shared and noisy, so the headline figure is a ratio against a naive reference measured in the
 same run: a plain `nn.GRUCell` RSSM of the same sizes with the model's encoder and decoder,
-doing only the world-model update (KL + reconstruction, one Adam step). The reference runs
-first and last; the ratios use the mean of its two medians and `naive_drift` shows how much
-the machine changed in between.
+doing only the world-model update (KL + reconstruction, one Adam step).
 
-Every configuration runs in a fresh subprocess, so its peak memory (the RSS high-water mark
-from getrusage) is its own. tracemalloc would miss it: tensors are allocated by torch's C++
-allocator, not through Python's. `rss_base_mb` is the mark after imports and batches, before
-the model is built.
+Each configuration lives in its own fresh worker process and the workers take turns, one
+update each per round, so load bursts hit them alike; ratios are medians of per-round ratios.
+Peak memory is each worker's RSS high-water mark (getrusage), its own as the process is
+fresh; tracemalloc would miss it, as tensors come from torch's C++ allocator, not Python's.
+`rss_base_mb` is the mark after imports and batches, before the model is built.
 
 `--profile` instead prints the top ops of one update (torch.profiler, self CPU time) and the
 learner functions by cumulative time (cProfile).
@@ -22,6 +21,7 @@ import argparse
 import cProfile
 import datetime
 import json
+import os
 import platform
 import pstats
 import resource
@@ -42,7 +42,7 @@ from learner.nets import ACTIVATIONS, make_encoder_decoder
 ROOT = Path(__file__).resolve().parents[1]
 BATCH, LENGTH, ACTIONS, THREADS, SEED = 16, 64, 7, 2, 0
 OBS = {"pixels": ((64, 64, 3), 256), "symbolic": ((7, 7, 3), 11)}  # shape, values < high
-RUNS = ("naive", "full", "p2e", "naive")
+RUNS = ("naive", "full", "p2e")
 SHEEPRL_XS_PIXELS_S = 7.5  # sheeprl 0.8.4, DreamerV3 XS, 64x64 pixels, 16 x 64, these 2 cores
 
 
@@ -107,7 +107,7 @@ class NaiveWorldModel(nn.Module):
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
-        return float(loss)
+        return float(loss.detach())
 
 
 def max_rss_mb() -> float:
@@ -132,21 +132,19 @@ def build(args, run: str):
     return agent.train, agent.num_parameters()
 
 
-def worker(args) -> dict:
-    """One configuration, in this (fresh) process: times of the updates after warm-up."""
+def worker(args) -> None:
+    """One configuration in this fresh process: prints its sizes, then times one update per
+    line read from stdin (the index of the update), so the parent can interleave configs."""
     data = batches(args.obs)
     base = max_rss_mb()
     step, params = build(args, args.worker)
-    times = []
-    for i in range(args.warmup + args.updates):
+    print(json.dumps({"params": {**params, "total": sum(params.values())},
+                      "rss_base_mb": base}), flush=True)
+    for line in sys.stdin:
         start = time.perf_counter()
-        step(data[i % 2])
-        if i >= args.warmup:
-            times.append(time.perf_counter() - start)
-    q1, median, q3 = statistics.quantiles(times, n=4, method="inclusive")
-    return {"run": args.worker, "median_s": median, "iqr_s": q3 - q1, "times_s": times,
-            "params": {**params, "total": sum(params.values())},
-            "rss_base_mb": base, "rss_peak_mb": max_rss_mb()}
+        step(data[int(line) % 2])
+        print(json.dumps({"s": time.perf_counter() - start, "rss_peak_mb": max_rss_mb()}),
+              flush=True)
 
 
 def profile(args) -> None:
@@ -167,27 +165,42 @@ def profile(args) -> None:
 
 
 def bench(args) -> dict:
-    common = ["--preset", args.preset, "--algo", args.algo, "--obs", args.obs,
-              "--updates", str(args.updates), "--warmup", str(args.warmup)]
-    runs = []
-    for run in RUNS:
-        out = subprocess.run([sys.executable, "-m", "learner.bench", *common, "--worker", run],
-                             cwd=ROOT, check=True, stdout=subprocess.PIPE, text=True).stdout
-        runs.append(json.loads(out.splitlines()[-1]))
-        print(f"  {run}: {runs[-1]['median_s']:.3f} s", file=sys.stderr, flush=True)
-    medians = {r["run"]: r["median_s"] for r in runs[1:-1]}
-    naive = statistics.mean([runs[0]["median_s"], runs[-1]["median_s"]])
+    """Round-robin over one worker process per configuration, one update at a time, so that
+    the machine's bursts of load hit every configuration alike; ratios are per round."""
+    common = ["--preset", args.preset, "--algo", args.algo, "--obs", args.obs]
+    procs = {run: subprocess.Popen([sys.executable, "-m", "learner.bench", *common,
+                                    "--worker", run], cwd=ROOT, text=True,
+                                   stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+             for run in RUNS}
+    runs = {run: {**json.loads(p.stdout.readline()), "times_s": []} for run, p in procs.items()}
+    for i in range(args.warmup + args.updates):
+        for run, p in procs.items():
+            p.stdin.write(f"{i}\n")
+            p.stdin.flush()
+            out = json.loads(p.stdout.readline())
+            runs[run]["rss_peak_mb"] = out["rss_peak_mb"]
+            if i >= args.warmup:
+                runs[run]["times_s"].append(out["s"])
+        print(f"  round {i + 1}/{args.warmup + args.updates}, load {os.getloadavg()[0]:.1f}",
+              file=sys.stderr, flush=True)
+    for p in procs.values():
+        p.stdin.close()
+        p.wait()
+    for r in runs.values():
+        q1, r["median_s"], q3 = statistics.quantiles(r["times_s"], n=4, method="inclusive")
+        r["iqr_s"] = q3 - q1
+    ratio = lambda run: statistics.median(
+        a / b for a, b in zip(runs[run]["times_s"], runs["naive"]["times_s"]))
     result = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
               "torch": torch.__version__, "python": platform.python_version(),
-              "preset": args.preset, "algo": args.algo, "obs": args.obs,
-              "batch": [BATCH, LENGTH], "threads": THREADS, "warmup": args.warmup,
-              "updates": args.updates, "runs": runs, "naive_wm_only_s": naive,
-              "naive_drift": runs[-1]["median_s"] / runs[0]["median_s"],
-              "full_over_naive": medians["full"] / naive, "p2e_over_naive": medians["p2e"] / naive,
+              "cpus": os.cpu_count(), "preset": args.preset, "algo": args.algo,
+              "obs": args.obs, "batch": [BATCH, LENGTH], "threads": THREADS,
+              "warmup": args.warmup, "updates": args.updates, "runs": runs,
+              "full_over_naive": ratio("full"), "p2e_over_naive": ratio("p2e"),
               "target_full_over_naive": 1.0}
     if (args.preset, args.algo, args.obs) == ("XS", "dreamerv3", "pixels"):
         result.update({"sheeprl_0.8.4_s": SHEEPRL_XS_PIXELS_S, "target_full_over_sheeprl": 0.5,
-                       "full_over_sheeprl": medians["full"] / SHEEPRL_XS_PIXELS_S})
+                       "full_over_sheeprl": runs["full"]["median_s"] / SHEEPRL_XS_PIXELS_S})
     return result
 
 
@@ -197,14 +210,14 @@ def report(result: dict) -> None:
           f"{result['updates']} timed updates, torch {result['torch']}")
     print(f"{'run':<6} {'median s':>9} {'IQR s':>7} {'peak RSS MB':>12} {'base MB':>8} "
           f"{'params':>11}")
-    for r in result["runs"]:
-        print(f"{r['run']:<6} {r['median_s']:>9.3f} {r['iqr_s']:>7.3f} {r['rss_peak_mb']:>12.0f} "
+    for run, r in result["runs"].items():
+        print(f"{run:<6} {r['median_s']:>9.3f} {r['iqr_s']:>7.3f} {r['rss_peak_mb']:>12.0f} "
               f"{r['rss_base_mb']:>8.0f} {r['params']['total']:>11,}")
-    for r in result["runs"][1:3]:
-        print(f"params {r['run']}: " + ", ".join(f"{k} {v:,}" for k, v in r["params"].items()))
-    print(f"full / naive_wm_only   {result['full_over_naive']:.2f}  (target <= 1.0)")
-    print(f"p2e / naive_wm_only    {result['p2e_over_naive']:.2f}")
-    print(f"naive drift last/first {result['naive_drift']:.2f}")
+    for run in ("full", "p2e"):
+        print(f"params {run}: " + ", ".join(
+            f"{k} {v:,}" for k, v in result["runs"][run]["params"].items()))
+    print(f"full / naive_wm_only  {result['full_over_naive']:.2f}  (target <= 1.0)")
+    print(f"p2e / naive_wm_only   {result['p2e_over_naive']:.2f}")
     if "full_over_sheeprl" in result:
         print(f"full / sheeprl 0.8.4 ({SHEEPRL_XS_PIXELS_S} s)  {result['full_over_sheeprl']:.2f}"
               f"  (target <= 0.5)")
@@ -217,16 +230,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--algo", default="dreamerv3", choices=("dreamerv2", "dreamerv3"))
     parser.add_argument("--obs", default="pixels", choices=tuple(OBS))
     parser.add_argument("--updates", type=int, help="timed updates (5; tiny: 20)")
-    parser.add_argument("--warmup", type=int, help="untimed updates first (1; tiny: 3)")
+    parser.add_argument("--warmup", type=int, help="untimed updates first (2; tiny: 3)")
     parser.add_argument("--out", type=Path, help="docs/bench/learner_<preset>_<algo>_<obs>.json")
     parser.add_argument("--profile", action="store_true", help="profile one update instead")
-    parser.add_argument("--worker", choices=sorted(set(RUNS)), help=argparse.SUPPRESS)
+    parser.add_argument("--worker", choices=RUNS, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     tiny = args.preset == "tiny"
     args.updates = args.updates or (20 if tiny else 5)
-    args.warmup = (3 if tiny else 1) if args.warmup is None else args.warmup
+    args.warmup = (3 if tiny else 2) if args.warmup is None else args.warmup
     if args.worker:
-        print(json.dumps(worker(args)))
+        worker(args)
     elif args.profile:
         profile(args)
     else:

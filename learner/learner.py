@@ -149,7 +149,7 @@ class Learner:
         autocast = self.config.precision == "bf16" and self.device.type == "cuda"
         with torch.autocast("cuda", torch.bfloat16, enabled=autocast):
             try:
-                return self.agent.train(batch)
+                return self.agent.update(batch)
             except FloatingPointError as e:
                 last = self._checkpoint_paths()[-1:] or ["none yet"]
                 raise FloatingPointError(f"{e}; the last finite checkpoint is {last[0]}") from None

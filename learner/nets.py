@@ -18,8 +18,10 @@ ACTIVATIONS = {"elu": nn.ELU, "silu": nn.SiLU}
 
 
 def obs_kind(shape: tuple[int, ...], dtype: str) -> str:
-    if dtype == "uint8" and len(shape) == 3 and shape[0] >= 16 and shape[0] % 16 == 0 \
-            and shape[1] % 16 == 0 and shape[2] in (1, 3, 4):
+    if dtype == "uint8" and len(shape) == 3 and min(shape[:2]) >= 16 and shape[2] in (1, 3, 4):
+        if shape[0] % 16 or shape[1] % 16:
+            raise ValueError(f"obs: image sides must be multiples of 16 (the CNN halves them "
+                             f"4 times), got {list(shape)}; resize, e.g. to 64x64")
         return "image"
     if dtype.startswith(("int", "uint")) or dtype == "bool":
         return "grid"

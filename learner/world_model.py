@@ -63,16 +63,26 @@ class WorldModel(nn.Module):
         return torch.sigmoid(self.cont_head(feat).squeeze(-1))
 
     def check_batch(self, batch: dict[str, torch.Tensor]) -> None:
+        """Raises ValueError naming the field when the batch does not fit the model."""
         missing = [k for k in BATCH_FIELDS if k not in batch]
         if missing:
             raise ValueError(f"batch: missing fields {missing}; the model needs {list(BATCH_FIELDS)}")
-        b, t = batch["reward"].shape[:2]
+        reference = next((k for k in ("reward", "is_first") if batch[k].dim() == 2), None)
+        if reference is None:
+            raise ValueError(f"batch['reward']: shape {list(batch['reward'].shape)}, expected [B, T]")
+        b, t = batch[reference].shape
         expected = {"obs": (b, t, *self.obs_shape), "action": (b, t, self.action_dim),
                     "reward": (b, t), "is_first": (b, t), "is_terminal": (b, t)}
+        if "valid" in batch:
+            expected["valid"] = (b, t)
         for name, shape in expected.items():
             if tuple(batch[name].shape) != shape:
                 raise ValueError(f"batch['{name}']: shape {list(batch[name].shape)}, the model "
                                  f"expects {list(shape)} (B={b}, T={t})")
+        values = getattr(self.encoder, "values", None)  # grid encoders embed ids < values
+        if values is not None and int(batch["obs"].max()) >= values:
+            raise ValueError(f"batch['obs']: grid value {int(batch['obs'].max())} >= "
+                             f"model.grid_values = {values}; raise model.grid_values")
 
     def loss(self, batch: dict[str, torch.Tensor], state: dict | None = None
              ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor]]:

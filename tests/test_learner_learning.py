@@ -60,7 +60,7 @@ def test_reward_is_predicted_where_earned_and_the_imagined_policy_walks_right():
     agent = Agent((CELLS,), "float32", 2, config)
     early, late = [], []
     for update in range(300):
-        metrics = agent.train(sample_batch(episodes, rng, config.batch_size, config.batch_length))
+        metrics = agent.update(sample_batch(episodes, rng, config.batch_size, config.batch_length))
         (early if update < 20 else late if update >= 280 else []).append(metrics)
     mean = lambda rows, key: float(np.mean([r[key] for r in rows]))
     assert mean(late, "reward_loss") < 0.5 * mean(early, "reward_loss")

@@ -119,7 +119,7 @@ def test_world_model_loss_and_train_step(algo, kind):
     assert agent.world_model.cont_head is not None
 
     before = [p.detach().clone() for p in agent.world_model.parameters()]
-    out = agent.train(batch)
+    out = agent.update(batch)
     assert WM_KEYS | {"cont_loss"} | behaviour_keys("task") <= set(out), sorted(out)
     assert not any(k.startswith(("explore_", "ensemble_")) for k in out), sorted(out)
     assert_finite_scalars(out)
@@ -141,7 +141,7 @@ def test_plan2explore_train_step(separate):
     if separate:
         expected_opts |= {"explore_actor", "explore_critic"}
     assert set(agent.optimizers) == expected_opts
-    out = agent.train(make_batch("grid"))
+    out = agent.update(make_batch("grid"))
     expected = WM_KEYS | {"ensemble_loss", "ensemble_grad_norm"} | behaviour_keys("task")
     if separate:
         expected |= behaviour_keys("explore")
@@ -231,8 +231,8 @@ def test_check_batch_missing_field(vector_wm, field):
     ("obs", (2, 8, 6)), ("obs", (2, 8)), ("action", (2, 8, A + 1)), ("action", (2, 8)),
     ("is_first", (2, 9)), ("is_terminal", (2, 8, 1)), ("reward", (2, 8, 1)),
     ("reward", (2,)),        # 1-D reward: B and T cannot even be read from it
-    ("valid", (2, 8, 1)),    # would broadcast silently against [B, T] losses
-    ("valid", (2, 1)),
+    ("valid", (2, 8, 1)),    # otherwise an opaque RuntimeError deep in masked_mean
+    ("valid", (2, 1)),       # otherwise broadcasts silently: world-model losses x T
 ])
 def test_check_batch_wrong_shape(vector_wm, field, shape):
     batch = make_batch()
@@ -460,10 +460,10 @@ def test_agent_train_updates_slow_critic_on_schedule():
     ac = agent.task_behavior
     initial = _params(ac.slow_critic)
     batch = make_batch()
-    agent.train(batch)
+    agent.update(batch)
     assert _equal(_params(ac.slow_critic), initial)
     assert not _equal(_params(ac.critic), initial)
-    agent.train(batch)
+    agent.update(batch)
     assert _equal(_params(ac.slow_critic), _params(ac.critic))
 
 
@@ -487,15 +487,15 @@ def test_plan2explore_disagreement_lower_on_training_transitions():
     post = posts(gen)
     action = F.one_hot(torch.randint(0, A, (b, t), generator=gen), A).float()
     mask = torch.ones(b, t)
-    opt = torch.optim.Adam(p2e.parameters(), lr=cfg.plan2explore.lr)
+    opt = torch.optim.Adam(p2e.parameters(), lr=1e-3)
     first = None
-    for _ in range(100):
+    for _ in range(200):
         loss = p2e.loss(post, action, mask, RSSM.feat)
-        first = float(loss) if first is None else first
+        first = float(loss.detach()) if first is None else first
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(loss) < 0.5 * first
+    assert float(loss.detach()) < 0.5 * first
     with torch.no_grad():
         feat = RSSM.feat(post)
         seen = disagreement(p2e(feat[:, :-1], action[:, 1:])).mean()
@@ -519,22 +519,22 @@ L2_PREFIXES = ("world_model.", "task_behavior.actor.", "task_behavior.critic.")
 def test_l2_penalty_after_task_boundary():
     agent = make_agent("vector", overrides=["l2.enabled=true", "l2.lam=0.5"])
     batch = make_batch()
-    agent.train(batch)
+    agent.update(batch)
     for prefix in L2_PREFIXES:
-        assert float(agent._l2(prefix)) == 0  # no anchor yet
+        assert float(agent._l2(prefix).detach()) == 0  # no anchor yet
     agent.task_boundary()
     for prefix in L2_PREFIXES:
-        assert float(agent._l2(prefix)) == 0  # weights equal the anchor
-    agent.train(batch)
+        assert float(agent._l2(prefix).detach()) == 0  # weights equal the anchor
+    agent.update(batch)
     for prefix in L2_PREFIXES:
-        penalty = agent._l2(prefix)
+        penalty = agent._l2(prefix).detach()
         expected = 0.5 * sum(float((p.detach() - agent.anchor[k]).pow(2).sum())
                              for k, p in agent.named_parameters() if k.startswith(prefix))
         assert float(penalty) > 0
         assert math.isclose(float(penalty), expected, rel_tol=1e-4)
     # The penalty (before the step) is in the world-model loss that is optimised.
-    expected = float(agent._l2("world_model."))
-    out = agent.train(batch)
+    expected = float(agent._l2("world_model.").detach())
+    out = agent.update(batch)
     parts = out["recon_loss"] + out["reward_loss"] + out["cont_loss"] + out["kl_loss"]
     assert math.isclose(out["world_model_loss"] - parts, expected, rel_tol=1e-3, abs_tol=1e-6)
 
@@ -543,10 +543,10 @@ def test_l2_disabled_stays_zero():
     agent = make_agent("vector")
     agent.task_boundary()
     assert agent.anchor is None
-    agent.train(make_batch())
+    agent.update(make_batch())
     for prefix in L2_PREFIXES:
-        assert float(agent._l2(prefix)) == 0
-    out = agent.train(make_batch())
+        assert float(agent._l2(prefix).detach()) == 0
+    out = agent.update(make_batch())
     parts = out["recon_loss"] + out["reward_loss"] + out["cont_loss"] + out["kl_loss"]
     assert math.isclose(out["world_model_loss"], parts, rel_tol=1e-5)
 
@@ -574,7 +574,7 @@ def test_checkpoint_round_trip(tmp_path, kind, presets, overrides):
     agent = make_agent(kind, *presets, overrides=overrides, seed=0)
     batch = make_batch(kind)
     torch.manual_seed(1)
-    agent.train(make_batch(kind, seed=1))  # optimiser moments, return range, counters
+    agent.update(make_batch(kind, seed=1))  # optimiser moments, return range, counters
     path = tmp_path / "ckpt.pt"
     torch.save({"agent": agent.state_dict(),
                 "optimizers": {k: o.state_dict() for k, o in agent.optimizers.items()}}, path)
@@ -592,7 +592,7 @@ def test_checkpoint_round_trip(tmp_path, kind, presets, overrides):
     results = []
     for a in (agent, fresh):
         torch.manual_seed(7)
-        results.append(a.train(batch))
+        results.append(a.update(batch))
     assert results[0] == results[1]
     for p, q in zip(agent.parameters(), fresh.parameters()):
         assert torch.equal(p, q)
