@@ -1,0 +1,32 @@
+"""Presets and dotted overrides: applied in order, checked against the defaults by name."""
+
+import pytest
+
+from learner.config import load
+
+
+def test_presets_apply_left_to_right_and_overrides_last():
+    config = load(["dreamerv3", "XS"], ["behavior.horizon=10", "world_model.lr=3e-4"])
+    assert (config.algo, config.model.deter, config.model.units, config.model.cnn_depth) == \
+        ("dreamerv3", 256, 256, 24)
+    assert config.behavior.horizon == 10 and config.world_model.lr == 3e-4
+    assert config.behavior.discount == 0.997 and config.model.unimix == 0.01
+    assert load(["dreamerv2", "S"]).model.deter == 512
+    assert load(["M"]).model.units == 640
+    assert load(["dreamerv2", "p2e"]).world_model.recon_only is True
+    assert load().to_dict()["model"]["stoch"] == 32
+
+
+@pytest.mark.parametrize("presets,overrides,message", [
+    (["nope"], [], "preset 'nope': unknown"),
+    ([], ["behavior.horizn=3"], "behavior.horizn: unknown key"),
+    ([], ["behavior.horizon=ten"], "behavior.horizon: expected int"),
+    ([], ["model.norm=1"], "model.norm: expected bool"),
+    ([], ["behavior.horizon=0"], "behavior.horizon: invalid value 0"),
+    ([], ["algo=dreamerv9"], "algo: invalid value"),
+    ([], ["model=3"], "model: expected a mapping"),
+    ([], ["horizon"], "expected key=value"),
+])
+def test_bad_settings_name_the_key(presets, overrides, message):
+    with pytest.raises(ValueError, match=message):
+        load(presets, overrides)
