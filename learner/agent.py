@@ -35,7 +35,7 @@ class Policy(nn.Module):
         latent, prev_action = state
         keep = (~is_first.bool()).float().unsqueeze(-1)
         latent = {"deter": latent["deter"] * keep, "stoch": latent["stoch"] * keep.unsqueeze(-1)}
-        prior = self.rssm.img_step(latent, self.rssm.img_in_action(prev_action * keep))
+        prior = self.rssm.img_step(latent, self.rssm.img_in_action(prev_action * keep), sample=False)
         post = self.rssm.obs_step(prior, self.rssm.obs_embed(self.encoder(obs)))
         action = self.actor.act(self.rssm.feat(post), sample)
         return (post, action), action

@@ -81,16 +81,22 @@ class ActorCritic(nn.Module):
 
 
 class EnsembleLinear(nn.Module):
-    """K independent linear layers applied in one batched matmul: [K, M, I] -> [K, M, O]."""
+    """K independent linear layers in one batched matmul: [K, M, I] -> [K, M, O]; with
+    `shared_input` the input is one [M, I] for all members, done as a single [I, K*O] matmul."""
 
-    def __init__(self, members: int, inp: int, out: int):
+    def __init__(self, members: int, inp: int, out: int, shared_input: bool = False):
         super().__init__()
         bound = inp ** -0.5
         self.weight = nn.Parameter(torch.empty(members, inp, out).uniform_(-bound, bound))
         self.bias = nn.Parameter(torch.zeros(members, 1, out))
+        self.shared_input = shared_input
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.baddbmm(self.bias, x, self.weight)
+        if self.shared_input:
+            k, inp, out = self.weight.shape
+            y = x @ self.weight.permute(1, 0, 2).reshape(inp, k * out)  # [M, K*O]
+            return y.reshape(-1, k, out).transpose(0, 1) + self.bias
+        return torch.bmm(x, self.weight) + self.bias
 
 
 class Plan2Explore(nn.Module):
@@ -102,7 +108,7 @@ class Plan2Explore(nn.Module):
         super().__init__()
         k, units = config.plan2explore.ensemble, config.model.units
         act = nn.ELU if config.model.act == "elu" else nn.SiLU
-        self.net = nn.Sequential(EnsembleLinear(k, feat_dim + action_dim, units), act(),
+        self.net = nn.Sequential(EnsembleLinear(k, feat_dim + action_dim, units, True), act(),
                                  EnsembleLinear(k, units, units), act(),
                                  EnsembleLinear(k, units, target_dim))
         self.members = k
@@ -111,8 +117,7 @@ class Plan2Explore(nn.Module):
         """[*, F], [*, A] -> predictions [K, *, target]."""
         x = torch.cat([feat, action], -1)
         lead = x.shape[:-1]
-        out = self.net(x.reshape(1, -1, x.shape[-1]).expand(self.members, -1, -1))
-        return out.reshape(self.members, *lead, -1)
+        return self.net(x.reshape(-1, x.shape[-1])).reshape(self.members, *lead, -1)
 
     def loss(self, post: dict[str, torch.Tensor], action: torch.Tensor, mask: torch.Tensor,
              feat_fn: Callable) -> torch.Tensor:

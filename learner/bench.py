@@ -1,18 +1,15 @@
 """`python -m learner.bench [--preset tiny|XS|S] [--algo dreamerv2|dreamerv3]
 [--obs pixels|symbolic] [--updates N] [--out PATH] [--profile]`.
 
-Seconds per `Agent.train` update (world model + actor-critic), with and without Plan2Explore,
-on random batches of 16 x 64 made once up front, 2 threads, CPU, fixed seeds. The machine is
-shared and noisy, so the headline figure is a ratio against a naive reference measured in the
-same run: a plain `nn.GRUCell` RSSM of the same sizes with the model's encoder and decoder,
-doing only the world-model update (KL + reconstruction, one Adam step).
-
-Each configuration lives in its own fresh worker process and the workers take turns, one
-update each per round, so load bursts hit them alike; ratios are medians of per-round ratios.
-Peak memory is each worker's RSS high-water mark (getrusage), its own as the process is
-fresh; tracemalloc would miss it, as tensors come from torch's C++ allocator, not Python's.
-`rss_base_mb` is the mark after imports and batches, before the model is built.
-
+Seconds per `Agent.update` step (world model + actor-critic), with and without Plan2Explore,
+on random batches of 16 x 64 made once up front, 2 threads, CPU, fixed seeds; median and IQR
+of the timed updates after warm-up. The machine is shared and noisy, so the headline figure is
+a ratio against a naive reference in the same run: a plain `nn.GRUCell` RSSM of the same sizes
+with the model's encoder and decoder, doing only the world-model update (KL + reconstruction,
+one Adam step). Each configuration lives in a fresh worker process; the workers take turns, one
+update each per round, so load bursts hit them alike, and ratios are medians of per-round ones.
+Peak memory is each worker's own RSS high-water mark (getrusage); tracemalloc would miss it,
+as tensors come from torch's C++ allocator. `rss_base_mb`: the mark before the model is built.
 `--profile` instead prints the top ops of one update (torch.profiler, self CPU time) and the
 learner functions by cumulative time (cProfile).
 """
@@ -46,15 +43,9 @@ RUNS = ("naive", "full", "p2e")
 SHEEPRL_XS_PIXELS_S = 7.5  # sheeprl 0.8.4, DreamerV3 XS, 64x64 pixels, 16 x 64, these 2 cores
 
 
-def make_config(preset: str, algo: str, p2e: bool):
-    return load([algo, preset] + (["p2e"] if p2e else []),
-                [f"batch_size={BATCH}", f"batch_length={LENGTH}"])
-
-
 def make_batch(obs: str, gen: torch.Generator) -> dict[str, torch.Tensor]:
     shape, high = OBS[obs]
-    is_first = torch.zeros(BATCH, LENGTH, dtype=torch.bool)
-    is_first[:, 0] = True
+    is_first = (torch.arange(LENGTH) == 0).expand(BATCH, -1).clone()
     action = F.one_hot(torch.randint(0, ACTIONS, (BATCH, LENGTH), generator=gen), ACTIONS)
     return {"obs": torch.randint(0, high, (BATCH, LENGTH, *shape), generator=gen,
                                  dtype=torch.uint8),
@@ -124,12 +115,13 @@ def batches(obs: str) -> list[dict[str, torch.Tensor]]:
 
 def build(args, run: str):
     """(update function, parameter counts per part)."""
-    config = make_config(args.preset, args.algo, run == "p2e")
+    config = load([args.algo, args.preset] + (["p2e"] if run == "p2e" else []),
+                  [f"batch_size={BATCH}", f"batch_length={LENGTH}"])
     if run == "naive":
         model = NaiveWorldModel(args.obs, config)
         return model.train_step, {"world_model": sum(p.numel() for p in model.parameters())}
     agent = Agent(OBS[args.obs][0], "uint8", ACTIONS, config)
-    return agent.train, agent.num_parameters()
+    return agent.update, agent.num_parameters()
 
 
 def worker(args) -> None:
@@ -175,14 +167,12 @@ def bench(args) -> dict:
     runs = {run: {**json.loads(p.stdout.readline()), "times_s": []} for run, p in procs.items()}
     for i in range(args.warmup + args.updates):
         for run, p in procs.items():
-            p.stdin.write(f"{i}\n")
-            p.stdin.flush()
+            print(i, file=p.stdin, flush=True)
             out = json.loads(p.stdout.readline())
             runs[run]["rss_peak_mb"] = out["rss_peak_mb"]
             if i >= args.warmup:
                 runs[run]["times_s"].append(out["s"])
-        print(f"  round {i + 1}/{args.warmup + args.updates}, load {os.getloadavg()[0]:.1f}",
-              file=sys.stderr, flush=True)
+        print(f"  round {i + 1}/{args.warmup + args.updates}", file=sys.stderr, flush=True)
     for p in procs.values():
         p.stdin.close()
         p.wait()
@@ -193,8 +183,9 @@ def bench(args) -> dict:
         a / b for a, b in zip(runs[run]["times_s"], runs["naive"]["times_s"]))
     result = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
               "torch": torch.__version__, "python": platform.python_version(),
-              "cpus": os.cpu_count(), "preset": args.preset, "algo": args.algo,
-              "obs": args.obs, "batch": [BATCH, LENGTH], "threads": THREADS,
+              "cpus": os.cpu_count(), "load_avg_1_5_15": os.getloadavg(),
+              "preset": args.preset, "algo": args.algo, "obs": args.obs,
+              "batch": [BATCH, LENGTH], "threads": THREADS,
               "warmup": args.warmup, "updates": args.updates, "runs": runs,
               "full_over_naive": ratio("full"), "p2e_over_naive": ratio("p2e"),
               "target_full_over_naive": 1.0}
@@ -210,12 +201,12 @@ def report(result: dict) -> None:
           f"{result['updates']} timed updates, torch {result['torch']}")
     print(f"{'run':<6} {'median s':>9} {'IQR s':>7} {'peak RSS MB':>12} {'base MB':>8} "
           f"{'params':>11}")
-    for run, r in result["runs"].items():
+    runs = result["runs"]
+    for run, r in runs.items():
         print(f"{run:<6} {r['median_s']:>9.3f} {r['iqr_s']:>7.3f} {r['rss_peak_mb']:>12.0f} "
               f"{r['rss_base_mb']:>8.0f} {r['params']['total']:>11,}")
     for run in ("full", "p2e"):
-        print(f"params {run}: " + ", ".join(
-            f"{k} {v:,}" for k, v in result["runs"][run]["params"].items()))
+        print(f"params {run}: " + ", ".join(f"{k} {v:,}" for k, v in runs[run]["params"].items()))
     print(f"full / naive_wm_only  {result['full_over_naive']:.2f}  (target <= 1.0)")
     print(f"p2e / naive_wm_only   {result['p2e_over_naive']:.2f}")
     if "full_over_sheeprl" in result:
@@ -236,8 +227,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--worker", choices=RUNS, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     tiny = args.preset == "tiny"
-    args.updates = args.updates or (20 if tiny else 5)
+    args.updates = (20 if tiny else 5) if args.updates is None else args.updates
     args.warmup = (3 if tiny else 2) if args.warmup is None else args.warmup
+    if args.updates < 2 or args.warmup < 0:
+        parser.error("--updates must be at least 2 (for the IQR), --warmup at least 0")
     if args.worker:
         worker(args)
     elif args.profile:

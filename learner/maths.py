@@ -70,9 +70,14 @@ def sample_straight_through(logits: Tensor, generator: torch.Generator | None = 
     The generator must live on the same device as the logits.
     """
     probs = torch.softmax(logits, -1)
-    classes = probs.shape[-1]
-    index = torch.multinomial(probs.detach().reshape(-1, classes), 1, generator=generator)
-    onehot = F.one_hot(index.squeeze(-1), classes).to(probs.dtype).reshape(probs.shape)
+    # Inverse-CDF sampling: one uniform per group (multinomial draws one exponential per class,
+    # which was 10x slower here).
+    u = torch.rand(probs.shape[:-1] + (1,), generator=generator, device=probs.device,
+                   dtype=probs.dtype)
+    index = (probs.detach().cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
+    onehot = F.one_hot(index, probs.shape[-1]).to(probs.dtype)
+    if not (torch.is_grad_enabled() and probs.requires_grad):
+        return onehot
     # Parenthesised so the forward value is exactly the one-hot: (1 + p) - p need not be 1.
     return onehot + (probs - probs.detach())
 
@@ -155,4 +160,6 @@ def percentile_scale(returns: Tensor, low_high: Tensor | None, decay: float = 0.
 def disagreement(predictions: Tensor) -> Tensor:
     """Plan2Explore intrinsic reward [*]: std over ensemble members of predictions [K, *, D]
     (population std), averaged over D."""
-    return predictions.std(dim=0, correction=0).mean(-1)
+    # The explicit form: torch's strided std over dim 0 was 5x slower on CPU.
+    centred = predictions - predictions.mean(0)
+    return centred.pow(2).mean(0).sqrt().mean(-1)

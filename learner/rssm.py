@@ -52,11 +52,19 @@ class RSSM(nn.Module):
         logits = unimix(logits.unflatten(-1, (self.stoch, self.classes)), self.mix)
         return {"stoch": sample_straight_through(logits), "logits": logits}
 
-    def img_step(self, state: dict, action_in: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Prior of the next state; `action_in` is img_in_action(action), [*, U]."""
+    def img_step(self, state: dict, action_in: torch.Tensor, sample: bool = True
+                 ) -> dict[str, torch.Tensor]:
+        """Prior of the next state; `action_in` is img_in_action(action), [*, U]. Without
+        `sample` only deter is computed: when a posterior follows, the prior's sample is unused."""
         x = self.img_in_post(self.img_in_stoch(state["stoch"].flatten(-2)) + action_in)
         deter = self.gru(x, state["deter"])
+        if not sample:
+            return {"deter": deter}
         return {"deter": deter, **self._latent(self.prior_net(deter))}
+
+    def prior_logits(self, deter: torch.Tensor) -> torch.Tensor:
+        """Prior logits [*, S, C] for deterministic states [*, D] (batched after observe)."""
+        return unimix(self.prior_net(deter).unflatten(-1, (self.stoch, self.classes)), self.mix)
 
     def obs_step(self, prior: dict, embed_in: torch.Tensor) -> dict[str, torch.Tensor]:
         """Posterior given the prior; `embed_in` is obs_embed(embed), [*, U]."""
@@ -66,7 +74,8 @@ class RSSM(nn.Module):
     def observe(self, embed: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor,
                 state: dict | None = None) -> tuple[dict, dict]:
         """Posteriors and priors for a sequence: embed [B, T, E], action [B, T, A],
-        is_first [B, T] -> (post, prior), each a state dict of [B, T, ...]."""
+        is_first [B, T] -> (post, prior), each a state dict of [B, T, ...]; the priors carry
+        deter and logits (their samples are never needed)."""
         batch, steps = embed.shape[:2]
         assert action.shape[:2] == (batch, steps) and is_first.shape == (batch, steps), \
             (embed.shape, action.shape, is_first.shape)
@@ -74,16 +83,15 @@ class RSSM(nn.Module):
         keep = (~is_first.bool()).float().unsqueeze(-1)  # [B, T, 1]
         action_in = self.img_in_action(action * keep)
         embed_in = self.obs_embed(embed)
-        posts, priors = [], []
+        posts = []
         for t in range(steps):
             k = keep[:, t]  # the initial state is all zeros, so a reset is a multiply
             state = {"deter": state["deter"] * k, "stoch": state["stoch"] * k.unsqueeze(-1)}
-            prior = self.img_step(state, action_in[:, t])
-            state = self.obs_step(prior, embed_in[:, t])
+            state = self.obs_step(self.img_step(state, action_in[:, t], sample=False),
+                                  embed_in[:, t])
             posts.append(state)
-            priors.append(prior)
-        stack = lambda states: {k: torch.stack([s[k] for s in states], 1) for k in states[0]}
-        return stack(posts), stack(priors)
+        post = {k: torch.stack([s[k] for s in posts], 1) for k in posts[0]}
+        return post, {"deter": post["deter"], "logits": self.prior_logits(post["deter"])}
 
     def imagine(self, policy, start: dict[str, torch.Tensor], horizon: int
                 ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:

@@ -344,8 +344,8 @@ def test_action_at_is_first_step_is_ignored():
         torch.manual_seed(5)
         with torch.no_grad():
             outs.append(rssm.observe(embed, act, is_first))
-    for a, b in zip(*outs):
-        for key in ("deter", "stoch", "logits"):
+    for a, b in zip(*outs):  # posteriors carry deter/stoch/logits, priors deter/logits
+        for key in a:
             torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
 
 
