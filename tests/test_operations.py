@@ -107,6 +107,7 @@ def test_sigterm_drains_in_flight_inserts_and_restarts_exactly(start_server):
     sent_first.wait(10)
     server.proc.send_signal(signal.SIGTERM)
     assert next(watch).status == health_pb2.HealthCheckResponse.NOT_SERVING
+    watch.cancel()  # a watch never ends by itself, so it would hold the drain for --grace
     assert response.result(timeout=30).episodes_received == 2
     assert server.proc.wait(30) == 0
     channel.close()
