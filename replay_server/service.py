@@ -1,5 +1,6 @@
 """The gRPC face of the buffer: ReplayService, auth, health and reflection."""
 
+import functools
 import hmac
 import itertools
 import time
@@ -102,7 +103,7 @@ def _chunks(rows: SampledRows, batch_index: int, limit: int, row_bytes: int):
     specs = rows.specs()
     for start in range(0, batch_size, per_message):
         stop = min(start + per_message, batch_size)
-        yield wire.encode_sample_chunk(specs, stop - start, lambda out: rows.read(start, out),
+        yield wire.encode_sample_chunk(specs, stop - start, functools.partial(rows.read, start),
                                        batch_index, start, stop == batch_size)
 
 

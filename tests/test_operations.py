@@ -16,7 +16,7 @@ from grpc_reflection.v1alpha.proto_reflection_descriptor_database import (
 
 from replay_server.proto import replay_pb2, replay_pb2_grpc
 from replay_server.tensors import to_tensor
-from tests.conftest import launch, make_episode, wait_listening
+from tests.conftest import make_episode, wait_listening
 
 ROOT = Path(__file__).resolve().parents[1]
 
