@@ -75,7 +75,8 @@ class ReplayServicer(replay_pb2_grpc.ReplayServiceServicer):
             deadline = _deadline(request.timeout_seconds, context)
             rows = self.buffer.sample(request.batch_size, request.sequence_length, rng,
                                       deadline, context.is_active)
-            try:
+            try:  # measured again: a sampler that waited on an empty buffer had no signature
+                row_bytes = self.buffer.sequence_bytes(request.sequence_length)
                 yield from _chunks(rows, batch_index, limit, row_bytes)
             finally:
                 rows.close()

@@ -181,3 +181,16 @@ def test_min_steps_holds_sampling_until_the_buffer_has_them(start_server):
         assert "300 steps, sampling needs 500" in error.value.details()
         client.insert([make_episode(100, np.random.default_rng(i)) for i in range(3, 5)])
         assert next(iter(client.sample(2, 10, num_batches=1, timeout_seconds=5)))["valid"].all()
+
+
+def test_a_sampler_waiting_on_an_empty_buffer_gets_the_first_episodes(start_server):
+    server = start_server("--min-steps", "10", capacity=1000)
+    got = []
+    with server.client() as client:
+        thread = threading.Thread(target=lambda: got.append(
+            next(iter(client.sample(2, 4, num_batches=1, timeout_seconds=20)))))
+        thread.start()
+        time.sleep(0.5)
+        client.insert([make_episode(10)])
+        thread.join(30)
+    assert got and got[0]["obs"].shape == (2, 4, 7, 7, 3) and got[0]["valid"].all()
