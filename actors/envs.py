@@ -1,0 +1,175 @@
+"""Environment suite: Minigrid, MiniHack and generic Gymnasium tasks behind one step-dict API.
+
+Every step dict follows the learner's episode layout: `obs` is what the agent saw, `action` the
+float32 one-hot of the action that led to it (zeros on the first step), `reward` the float32
+reward for arriving at it (0 on the first step), and `is_first`, `is_last`, `is_terminal`.
+Hitting the time limit (ours or the env's own) is truncation: is_last without is_terminal.
+
+NLE (MiniHack) environments are not thread-safe: give every worker thread its own env.
+"""
+
+from typing import Callable
+
+import gymnasium as gym
+import numpy as np
+from PIL import Image
+
+MINIHACK = {
+    name: f"MiniHack-{name}-v0"
+    for name in [
+        "Room-Random-15x15", "Room-Monster-15x15", "Room-Trap-15x15", "Room-Ultimate-15x15",
+        "River-Narrow", "River", "River-Monster", "HideNSeek",
+    ]
+}
+DOORKEY_9X9 = "MiniGrid-DoorKey-9x9"  # ours: minigrid registers no 9x9 DoorKey
+MINIGRID_CROSSINGS = ["MiniGrid-SimpleCrossingS9N1-v0", "MiniGrid-LavaCrossingS9N1-v0"]
+
+TASK_SEQUENCES: dict[str, list[str]] = {
+    "minigrid3": ["MiniGrid-DoorKey-8x8-v0", *MINIGRID_CROSSINGS],  # what the paper's code ran
+    "minigrid3-9x9": [DOORKEY_9X9, *MINIGRID_CROSSINGS],
+    "minihack4": [MINIHACK[n] for n in ["Room-Random-15x15", "Room-Trap-15x15", "River-Narrow", "River-Monster"]],
+    "minihack8": list(MINIHACK.values()),
+}
+OBS_MODES = ("pixels", "symbolic")
+IMAGE_SIZE = 64
+
+
+def _resize(image: np.ndarray) -> np.ndarray:
+    if image.shape[:2] == (IMAGE_SIZE, IMAGE_SIZE):
+        return image
+    resized = Image.fromarray(image).resize((IMAGE_SIZE, IMAGE_SIZE), Image.NEAREST)
+    return np.asarray(resized, dtype=np.uint8)
+
+
+def _is_image(space: gym.Space) -> bool:
+    return isinstance(space, gym.spaces.Box) and space.dtype == np.uint8 and len(space.shape) == 3
+
+
+def _build(task: str, obs_mode: str) -> tuple[gym.Env, Callable[[object], np.ndarray], str | None]:
+    """The raw Gymnasium env, the function turning its observation into ours, and the dict key
+    of that observation (None when it is not a dict)."""
+    if task.startswith("MiniHack-"):
+        import minihack  # noqa: F401  (registers the MiniHack ids)
+
+        key = "pixel_crop" if obs_mode == "pixels" else "glyphs_crop"
+        env = gym.make(
+            task, observation_keys=(key,), reward_win=1, reward_lose=0,
+            penalty_step=-0.001, character="mon-hum-neu-mal",
+        )
+        return env, (lambda o: _resize(o[key])) if obs_mode == "pixels" else (lambda o: o[key]), key
+    if task.startswith("MiniGrid-"):
+        import minigrid  # noqa: F401  (registers the MiniGrid ids)
+        from minigrid.envs import DoorKeyEnv
+        from minigrid.wrappers import RGBImgPartialObsWrapper
+
+        env = DoorKeyEnv(size=9) if task == DOORKEY_9X9 else gym.make(task)
+        if obs_mode == "pixels":
+            return RGBImgPartialObsWrapper(env, tile_size=8), lambda o: _resize(o["image"]), "image"
+        return env, lambda o: o["image"], "image"
+    try:
+        env = gym.make(task, render_mode="rgb_array" if obs_mode == "pixels" else None)
+    except gym.error.Error as error:
+        raise ValueError(f"task: unknown task {task!r} ({error})") from error
+    if obs_mode == "symbolic":
+        if not isinstance(env.observation_space, gym.spaces.Box):
+            env.close()
+            raise ValueError(f"obs_mode: 'symbolic' needs a Box observation, {task!r} has {env.observation_space}")
+        return env, np.asarray, None
+    if _is_image(env.observation_space):
+        return env, _resize, None
+    return env, lambda _: _resize(env.render()), None
+
+
+class DreamerEnv:
+    """One Gymnasium env stepping in the learner's episode layout.
+
+    `action_dim` widens the one-hot to a sequence's union action count (see `union_actions`):
+    an index a >= the task's own count n is executed as a % n, but recorded as a.
+    """
+
+    def __init__(self, task: str, obs_mode: str = "pixels", time_limit: int = 100,
+                 seed: int | None = None, action_dim: int | None = None):
+        if obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode: must be one of {OBS_MODES}, got {obs_mode!r}")
+        if not isinstance(time_limit, int) or time_limit < 1:
+            raise ValueError(f"time_limit: must be a positive int, got {time_limit!r}")
+        self.task, self.obs_mode, self.time_limit = task, obs_mode, time_limit
+        self._env, self._convert, self._obs_key = _build(task, obs_mode)
+        if not isinstance(self._env.action_space, gym.spaces.Discrete):
+            self._env.close()
+            raise ValueError(f"task: {task!r} has no discrete action space")
+        self.native_actions = int(self._env.action_space.n)
+        if action_dim is not None and action_dim < self.native_actions:
+            raise ValueError(f"action_dim: {action_dim} < {task!r}'s {self.native_actions} actions")
+        self.num_actions = action_dim or self.native_actions
+        self._seed, self._steps = seed, 0
+
+    @property
+    def obs_space(self) -> tuple[tuple[int, ...], str]:
+        """(shape, dtype name) of `obs`."""
+        if self.obs_mode == "pixels":
+            return (IMAGE_SIZE, IMAGE_SIZE, 3), "uint8"
+        space = self._env.observation_space
+        space = space if self._obs_key is None else space[self._obs_key]
+        return tuple(space.shape), np.dtype(space.dtype).name
+
+    def _seed_env(self, seed: int) -> int | None:
+        """NLE ignores reset(seed=...): its RNGs are seeded for the next reset via seed()."""
+        base = self._env.unwrapped
+        if hasattr(base, "nethack"):
+            base.seed(seed, seed, False)
+            return None
+        return seed
+
+    def reset(self, seed: int | None = None) -> dict:
+        seed = self._seed if seed is None else seed
+        self._seed = None  # the construction seed applies to the first reset only
+        obs, _ = self._env.reset(seed=None if seed is None else self._seed_env(seed))
+        self._steps = 0
+        return self._step_dict(obs, None, 0.0, first=True, last=False, terminal=False)
+
+    def step(self, action: int) -> dict:
+        action = int(action)
+        if not 0 <= action < self.num_actions:
+            raise ValueError(f"action: {action} outside [0, {self.num_actions})")
+        obs, reward, terminated, truncated, _ = self._env.step(action % self.native_actions)
+        self._steps += 1
+        last = terminated or truncated or self._steps >= self.time_limit
+        return self._step_dict(obs, action, reward, first=False, last=last, terminal=terminated)
+
+    def _step_dict(self, obs, action, reward, first, last, terminal) -> dict:
+        obs = np.array(self._convert(obs))
+        one_hot = np.zeros(self.num_actions, np.float32)
+        if action is not None:
+            one_hot[action] = 1.0
+        return {"obs": obs, "action": one_hot, "reward": np.float32(reward),
+                "is_first": first, "is_last": bool(last), "is_terminal": bool(terminal)}
+
+    def close(self) -> None:
+        self._env.close()
+
+
+def make_env(task: str, obs_mode: str = "pixels", time_limit: int = 100,
+             seed: int | None = None, action_dim: int | None = None) -> DreamerEnv:
+    """`task` is a TASK_SEQUENCES member, "MiniGrid-DoorKey-9x9" or any Gymnasium id."""
+    if not isinstance(task, str) or not task:
+        raise ValueError(f"task: must be a non-empty string, got {task!r}")
+    return DreamerEnv(task, obs_mode, time_limit, seed, action_dim)
+
+
+def union_actions(tasks: list[str]) -> int:
+    """The action count every task of a sequence shares: the largest one (see DreamerEnv)."""
+    counts = []
+    for task in tasks:
+        env = make_env(task)
+        counts.append(env.native_actions)
+        env.close()
+    return max(counts)
+
+
+def collect(env: DreamerEnv, policy_fn: Callable[[dict], int], seed: int | None = None) -> dict[str, np.ndarray]:
+    """Run one whole episode, `policy_fn(step_dict) -> action`, stacking each field to [T, ...]."""
+    steps = [env.reset(seed=seed)]
+    while not steps[-1]["is_last"]:
+        steps.append(env.step(policy_fn(steps[-1])))
+    return {key: np.stack([s[key] for s in steps]) for key in steps[0]}

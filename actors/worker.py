@@ -1,0 +1,106 @@
+"""An actor worker: steps several environments with the newest policy weights and inserts
+each finished episode into the replay server. Plain class; `ray.remote(EnvWorker)` makes it a
+Ray actor (`actors.worker.RemoteEnvWorker`).
+
+Until the first weights arrive it acts uniformly at random (Dreamer's prefill). Weights are
+taken between steps, never mid-batch, and only if newer than the ones held.
+"""
+
+from collections import defaultdict
+
+import numpy as np
+import ray
+import torch
+
+from actors.envs import make_env
+from learner.agent import Agent
+from learner.config import Config
+from replay_server.client import ReplayClient
+
+
+class EnvWorker:
+    def __init__(self, task: str, config: dict, replay_address: str, num_envs: int = 2,
+                 obs_mode: str = "symbolic", time_limit: int = 100, action_dim: int | None = None,
+                 seed: int = 0, token: str | None = None, score_episodes: bool = False):
+        torch.set_num_threads(1)
+        self.seed, self.obs_mode, self.time_limit = seed, obs_mode, time_limit
+        self.rng = np.random.default_rng(seed)
+        self.replay = ReplayClient(replay_address, token=token)
+        self.task, self.env_tasks = task, [task] * num_envs
+        self.action_dim = action_dim  # None: the first task's own; else the sequence's union
+        self.envs = [self._make_env(task, i) for i in range(num_envs)]
+        self.action_dim = self.envs[0].num_actions
+        shape, dtype = self.envs[0].obs_space
+        self.policy = Agent(shape, dtype, self.action_dim, Config(config)).policy().eval()
+        self.version = 0
+        self.score_episodes = score_episodes
+        self.steps = [env.reset(seed=seed * 1000 + i) for i, env in enumerate(self.envs)]
+        self.episodes = [defaultdict(list) for _ in self.envs]
+        self.state = self.policy.initial(len(self.envs))
+        self.counts = {"env_steps": 0, "episodes": 0}
+
+    def _make_env(self, task: str, index: int):
+        return make_env(task, self.obs_mode, self.time_limit, seed=self.seed * 1000 + index,
+                        action_dim=self.action_dim)
+
+    def set_weights(self, version: int, state: dict[str, torch.Tensor]) -> int:
+        """Copies newer weights in place (a compiled or shared module keeps its tensors)."""
+        if version > self.version:
+            with torch.no_grad():
+                for name, tensor in self.policy.state_dict().items():
+                    tensor.copy_(state[name])
+            self.version = version
+        return self.version
+
+    def set_task(self, task: str) -> None:
+        """Moves every environment to `task` at its next episode start."""
+        self.task = task
+
+    def run(self, steps: int) -> dict:
+        """Steps every environment `steps` times; returns counts and finished-episode returns."""
+        returns = []
+        for _ in range(steps):
+            actions = self._act()
+            for i, env in enumerate(self.envs):
+                step = self.steps[i]
+                for key, value in step.items():
+                    self.episodes[i][key].append(value)
+                if step["is_last"]:
+                    returns.append(self._finish(i))
+                    continue
+                self.steps[i] = env.step(int(actions[i]))
+                self.counts["env_steps"] += 1
+        return {**self.counts, "returns": returns, "version": self.version, "task": self.task}
+
+    def _act(self) -> np.ndarray:
+        if self.version == 0:
+            return self.rng.integers(0, self.action_dim, len(self.envs))
+        obs = torch.as_tensor(np.stack([s["obs"] for s in self.steps]))
+        is_first = torch.as_tensor(np.array([s["is_first"] for s in self.steps]))
+        self.state, action = self.policy(self.state, obs, is_first)
+        return action.argmax(-1).numpy()
+
+    def _finish(self, i: int) -> float:
+        """Inserts env i's episode, starts the next one (on the current task)."""
+        episode = {k: np.stack(v) for k, v in self.episodes[i].items()}
+        score = 0.0
+        if self.score_episodes and self.version > 0:
+            score = self.policy.score(*(torch.as_tensor(episode[k])
+                                        for k in ("obs", "action", "is_first")))
+        self.replay.insert([episode], metadata={"task": self.task}, scores=[score])
+        self.counts["episodes"] += 1
+        if self.env_tasks[i] != self.task:
+            self.envs[i].close()
+            self.env_tasks[i] = self.task
+            self.envs[i] = self._make_env(self.task, i)
+        self.episodes[i] = defaultdict(list)
+        self.steps[i] = self.envs[i].reset(seed=int(self.rng.integers(2**31)))
+        return float(episode["reward"].sum())
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+        self.replay.close()
+
+
+RemoteEnvWorker = ray.remote(EnvWorker)

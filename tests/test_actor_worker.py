@@ -1,0 +1,47 @@
+"""Actor workers as real Ray actors, inserting into a real replay server process."""
+
+import numpy as np
+import pytest
+import ray
+
+from actors.worker import RemoteEnvWorker
+from learner.agent import Agent
+from learner.config import load
+
+DOORKEY, CROSSING = "MiniGrid-DoorKey-8x8-v0", "MiniGrid-SimpleCrossingS9N1-v0"
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def test_workers_insert_labelled_episodes_and_take_newer_weights(ray_local, start_server):
+    server = start_server(capacity=100_000)
+    config = load(["dreamerv2", "tiny"])
+    worker = RemoteEnvWorker.remote(DOORKEY, config.to_dict(), server.address, num_envs=2,
+                                    obs_mode="symbolic", time_limit=20, seed=1)
+    counts = ray.get(worker.run.remote(45))  # random actions: 2 episodes per env of 21 steps
+    assert counts["episodes"] == 4 and counts["version"] == 0
+    with server.client() as client:
+        info = client.info(group_by="task")
+    assert info["episodes_by_group"] == {DOORKEY: 4} and info["steps_by_group"] == {DOORKEY: 84}
+    assert info["signature"]["obs"].shape == (7, 7, 3)
+    assert info["signature"]["action"].shape == (7,)
+
+    agent = Agent((7, 7, 3), "uint8", 7, config)
+    weights = agent.policy().state_dict()
+    assert ray.get(worker.set_weights.remote(2, weights)) == 2
+    assert ray.get(worker.set_weights.remote(1, weights)) == 2  # older versions are ignored
+    ray.get(worker.set_task.remote(CROSSING))
+    counts = ray.get(worker.run.remote(45))  # acting with the policy now
+    assert counts["version"] == 2 and counts["task"] == CROSSING
+    with server.client() as client:
+        info = client.info(group_by="task")
+        batch = next(iter(client.sample(4, 8, num_batches=1)))
+    assert info["episodes_by_group"][DOORKEY] >= 4 and info["episodes_by_group"].get(CROSSING, 0) >= 2
+    actions = batch["action"][batch["valid"] & ~batch["is_first"]]
+    assert np.all(actions.sum(-1) == 1)  # one-hot actions after the first step
+    ray.kill(worker)

@@ -1,0 +1,143 @@
+"""The environment suite on real Minigrid and MiniHack environments."""
+
+import numpy as np
+import pytest
+
+from actors.envs import TASK_SEQUENCES, collect, make_env, union_actions
+
+MINIGRID_TASKS = sorted(set(TASK_SEQUENCES["minigrid3"] + TASK_SEQUENCES["minigrid3-9x9"]))
+SHAPES = {
+    ("minigrid", "pixels"): ((64, 64, 3), "uint8"),
+    ("minigrid", "symbolic"): ((7, 7, 3), "uint8"),
+    ("minihack", "pixels"): ((64, 64, 3), "uint8"),
+    ("minihack", "symbolic"): ((9, 9), "int16"),
+}
+
+
+def random_policy(num_actions: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    return lambda _step: int(rng.integers(num_actions))
+
+
+def check_layout(episode: dict, num_actions: int) -> None:
+    T = len(episode["obs"])
+    assert episode["action"].shape == (T, num_actions) and episode["action"].dtype == np.float32
+    assert episode["reward"].shape == (T,) and episode["reward"].dtype == np.float32
+    assert episode["is_first"].tolist() == [True] + [False] * (T - 1)
+    assert episode["is_last"].tolist() == [False] * (T - 1) + [True]
+    assert not episode["is_terminal"][:-1].any()
+    assert not episode["action"][0].any() and episode["reward"][0] == 0
+    assert (episode["action"][1:].sum(axis=1) == 1).all()
+    assert set(np.unique(episode["action"][1:])) <= {0.0, 1.0}
+
+
+@pytest.mark.parametrize("obs_mode", ["pixels", "symbolic"])
+@pytest.mark.parametrize("task", MINIGRID_TASKS)
+def test_minigrid_tasks_build(task, obs_mode):
+    env = make_env(task, obs_mode, time_limit=10, seed=0)
+    shape, dtype = SHAPES["minigrid", obs_mode]
+    assert env.num_actions == 7 and env.obs_space == (shape, dtype)
+    episode = collect(env, random_policy(7), seed=0)
+    assert episode["obs"].shape[1:] == shape and episode["obs"].dtype == dtype
+    check_layout(episode, 7)
+    if "DoorKey" in task:
+        assert env._env.unwrapped.width == (9 if task == "MiniGrid-DoorKey-9x9" else 8)
+    env.close()
+
+
+@pytest.mark.parametrize("obs_mode", ["pixels", "symbolic"])
+@pytest.mark.parametrize("task", TASK_SEQUENCES["minihack4"])
+def test_minihack_tasks_build(task, obs_mode):
+    env = make_env(task, obs_mode, time_limit=5, seed=0)
+    shape, dtype = SHAPES["minihack", obs_mode]
+    assert env.num_actions == 8 and env.obs_space == (shape, dtype)
+    episode = collect(env, random_policy(8), seed=0)
+    assert episode["obs"].shape[1:] == shape and episode["obs"].dtype == dtype
+    check_layout(episode, 8)
+    env.close()
+
+
+def test_minihack8_all_build():
+    for task in TASK_SEQUENCES["minihack8"]:
+        env = make_env(task, "symbolic")
+        assert env.num_actions == 8 and env.reset(seed=1)["obs"].shape == (9, 9)
+        env.close()
+
+
+def test_time_limit_is_truncation():
+    env = make_env("MiniGrid-DoorKey-8x8-v0", "symbolic", time_limit=5)
+    episode = collect(env, random_policy(7), seed=3)  # DoorKey needs far more than 5 steps
+    assert len(episode["obs"]) == 6
+    check_layout(episode, 7)
+    assert not episode["is_terminal"].any()
+    env.close()
+
+
+def test_walking_into_lava_is_terminal():
+    env = make_env("MiniGrid-LavaCrossingS9N1-v0", "symbolic", time_limit=20)
+    forward = 2
+    episodes = [collect(env, lambda _: forward, seed=seed) for seed in range(20)]
+    terminal = [e for e in episodes if e["is_terminal"][-1]]
+    assert terminal, "no seed put lava straight ahead of the agent"
+    for episode in terminal:
+        check_layout(episode, 7)
+        assert episode["reward"][-1] == 0  # death, not success
+    env.close()
+
+
+@pytest.mark.parametrize("task", ["MiniGrid-SimpleCrossingS9N1-v0", "MiniHack-Room-Random-15x15-v0"])
+def test_same_seed_same_episode(task):
+    env = make_env(task, "symbolic", time_limit=15)
+    first, again, other = (collect(env, random_policy(env.num_actions, 7), seed=s) for s in (11, 11, 12))
+    for key in first:
+        np.testing.assert_array_equal(first[key], again[key])
+    assert not np.array_equal(first["obs"], other["obs"]) or not np.array_equal(first["reward"], other["reward"])
+    env.close()
+
+
+def test_construction_seed_applies_to_first_reset():
+    a, b = make_env("MiniGrid-LavaCrossingS9N1-v0", "symbolic", seed=4), make_env("MiniGrid-LavaCrossingS9N1-v0", "symbolic")
+    np.testing.assert_array_equal(a.reset()["obs"], b.reset(seed=4)["obs"])
+
+
+def test_union_actions_and_wrapping():
+    assert union_actions(TASK_SEQUENCES["minigrid3"]) == 7
+    assert union_actions(["MiniGrid-DoorKey-8x8-v0", "MiniHack-River-v0"]) == 8
+    env = make_env("MiniGrid-DoorKey-8x8-v0", "symbolic", seed=0, action_dim=8)
+    env.reset()
+    step = env.step(7)  # executed as 7 % 7 = 0, recorded as index 7
+    assert step["action"].shape == (8,) and step["action"][7] == 1
+    env.close()
+
+
+def test_generic_gymnasium_task():
+    env = make_env("CartPole-v1", "pixels", time_limit=3)
+    episode = collect(env, lambda _: 0, seed=0)
+    assert episode["obs"].shape == (4, 64, 64, 3) and episode["obs"].dtype == np.uint8
+    env.close()
+    env = make_env("CartPole-v1", "symbolic", time_limit=3)
+    assert env.obs_space == ((4,), "float32") and collect(env, lambda _: 1, seed=0)["obs"].shape == (4, 4)
+    env.close()
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        ({"task": "NoSuchTask-v0"}, "task"),
+        ({"task": ""}, "task"),
+        ({"task": "MiniGrid-DoorKey-8x8-v0", "obs_mode": "rgb"}, "obs_mode"),
+        ({"task": "MiniGrid-DoorKey-8x8-v0", "time_limit": 0}, "time_limit"),
+        ({"task": "MiniGrid-DoorKey-8x8-v0", "action_dim": 3}, "action_dim"),
+    ],
+)
+def test_bad_arguments(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        make_env(**kwargs)
+
+
+def test_bad_action():
+    env = make_env("MiniGrid-DoorKey-8x8-v0", "symbolic")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.step(7)
+    env.close()
