@@ -79,6 +79,7 @@ class Learner:
                 module.compile()  # in place: state_dict keys and loaded weights stay the module's
         self.publish = publisher or FilePublisher(self.run_dir / "weights")
         self.counters = {"updates": 0, "version": 0, "replayed_steps": 0}
+        self._env_steps = 0  # env steps the replay server had received when last asked
         self.checkpoints = self.run_dir / "checkpoints"
         self.checkpoints.mkdir(exist_ok=True)
         self._resume()
@@ -134,13 +135,14 @@ class Learner:
     def _wait_for_ratio(self, steps_per_batch: int, should_stop) -> int | None:
         """Blocks until one more update keeps replayed <= train_ratio x env steps received;
         returns the env steps received (None if asked to stop while waiting)."""
-        while True:
-            env_steps = self.replay.info()["steps_received"]
-            if self.counters["replayed_steps"] + steps_per_batch <= self.config.train_ratio * env_steps:
-                return env_steps
+        needed = (self.counters["replayed_steps"] + steps_per_batch) / self.config.train_ratio
+        while self._env_steps < needed:  # ask the server only once the known count is used up
             if should_stop():
                 return None
-            time.sleep(0.05)
+            self._env_steps = self.replay.info()["steps_received"]
+            if self._env_steps < needed:
+                time.sleep(0.05)
+        return self._env_steps
 
     def _to_device(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         return {k: torch.tensor(v, device=self.device) for k, v in batch.items()}

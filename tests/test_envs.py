@@ -31,29 +31,21 @@ def check_layout(episode: dict, num_actions: int) -> None:
     assert set(np.unique(episode["action"][1:])) <= {0.0, 1.0}
 
 
+SUITE_TASKS = [("minigrid", t, 7, 10) for t in MINIGRID_TASKS] + \
+    [("minihack", t, 8, 5) for t in TASK_SEQUENCES["minihack4"]]
+
+
 @pytest.mark.parametrize("obs_mode", ["pixels", "symbolic"])
-@pytest.mark.parametrize("task", MINIGRID_TASKS)
-def test_minigrid_tasks_build(task, obs_mode):
-    env = make_env(task, obs_mode, time_limit=10, seed=0)
-    shape, dtype = SHAPES["minigrid", obs_mode]
-    assert env.num_actions == 7 and env.obs_space == (shape, dtype)
-    episode = collect(env, random_policy(7), seed=0)
+@pytest.mark.parametrize("suite,task,actions,time_limit", SUITE_TASKS)
+def test_suite_tasks_build(suite, task, actions, time_limit, obs_mode):
+    env = make_env(task, obs_mode, time_limit=time_limit, seed=0)
+    shape, dtype = SHAPES[suite, obs_mode]
+    assert env.num_actions == actions and env.obs_space == (shape, dtype)
+    episode = collect(env, random_policy(actions), seed=0)
     assert episode["obs"].shape[1:] == shape and episode["obs"].dtype == dtype
-    check_layout(episode, 7)
+    check_layout(episode, actions)
     if "DoorKey" in task:
         assert env._env.unwrapped.width == (9 if task == "MiniGrid-DoorKey-9x9" else 8)
-    env.close()
-
-
-@pytest.mark.parametrize("obs_mode", ["pixels", "symbolic"])
-@pytest.mark.parametrize("task", TASK_SEQUENCES["minihack4"])
-def test_minihack_tasks_build(task, obs_mode):
-    env = make_env(task, obs_mode, time_limit=5, seed=0)
-    shape, dtype = SHAPES["minihack", obs_mode]
-    assert env.num_actions == 8 and env.obs_space == (shape, dtype)
-    episode = collect(env, random_policy(8), seed=0)
-    assert episode["obs"].shape[1:] == shape and episode["obs"].dtype == dtype
-    check_layout(episode, 8)
     env.close()
 
 
