@@ -83,7 +83,7 @@ def _build(task: str, obs_mode: str) -> tuple[gym.Env, Callable[[object], np.nda
 class DreamerEnv:
     """One Gymnasium env stepping in the learner's episode layout.
 
-    `action_dim` widens the one-hot to a sequence's union action count (see `union_actions`):
+    `action_dim` widens the one-hot to a sequence's union action count (see `sequence_spec`):
     an index a >= the task's own count n is executed as a % n, but recorded as a.
     """
 
@@ -157,14 +157,24 @@ def make_env(task: str, obs_mode: str = "pixels", time_limit: int = 100,
     return DreamerEnv(task, obs_mode, time_limit, seed, action_dim)
 
 
-def union_actions(tasks: list[str]) -> int:
-    """The action count every task of a sequence shares: the largest one (see DreamerEnv)."""
-    counts = []
-    for task in tasks:
-        env = make_env(task)
-        counts.append(env.native_actions)
+def sequence_spec(tasks: list[str], obs_mode: str = "pixels") -> tuple[tuple, str, int]:
+    """(obs shape, obs dtype, action count) that every task of a sequence shares: one
+    observation space, and the largest action count (see DreamerEnv). Errors name the task."""
+    specs = {}
+    for task in dict.fromkeys(tasks):
+        try:
+            env = make_env(task, obs_mode)
+        except gym.error.Error as e:
+            raise ValueError(f"run.tasks: {task!r} cannot be made: {e}") from None
+        specs[task] = (*env.obs_space, env.native_actions)
         env.close()
-    return max(counts)
+    spaces = {spec[:2] for spec in specs.values()}
+    if len(spaces) > 1:
+        shown = ", ".join(f"{t}: {s[1]} {list(s[0])}" for t, s in specs.items())
+        raise ValueError(f"run.tasks: the tasks' {obs_mode} observations differ ({shown}); "
+                         "one agent needs one observation space")
+    shape, dtype = spaces.pop()
+    return shape, dtype, max(spec[2] for spec in specs.values())
 
 
 def collect(env: DreamerEnv, policy_fn: Callable[[dict], int], seed: int | None = None) -> dict[str, np.ndarray]:

@@ -4,8 +4,11 @@ Env steps are counted across every actor; the schedule is a pure function of tha
 actors, the learner (task-boundary signal) and the run's records all agree on it.
 """
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
+
+from actors.envs import TASK_SEQUENCES
 
 
 @dataclass(frozen=True)
@@ -48,3 +51,20 @@ class TaskSchedule:
 
     def task_at(self, env_step: int) -> str:
         return self.phases[self.phase_at(env_step)][0]
+
+
+def expand_tasks(names: Sequence[str]) -> list[str]:
+    """Sequence names (TASK_SEQUENCES) replaced by their tasks; Gymnasium ids kept."""
+    return [task for name in names for task in TASK_SEQUENCES.get(name, [name])]
+
+
+def from_config(run: Mapping) -> TaskSchedule:
+    """The schedule of a config's `run` section (errors name the key)."""
+    tasks = expand_tasks(run["tasks"])
+    steps = list(run["steps_per_task"])
+    if len(steps) == 1:
+        steps *= len(tasks)
+    if len(steps) != len(tasks):
+        raise ValueError(f"run.steps_per_task: {len(steps)} values for {len(tasks)} tasks "
+                         f"{tasks}; give one value or one per task")
+    return TaskSchedule(tuple(tasks), tuple(steps), run["cycles"])

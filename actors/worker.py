@@ -6,6 +6,7 @@ Until the first weights arrive it acts uniformly at random (Dreamer's prefill). 
 taken between steps, never mid-batch, and only if newer than the ones held.
 """
 
+import os
 from collections import defaultdict
 
 import numpy as np
@@ -37,18 +38,15 @@ class EnvWorker:
         self.steps = [env.reset(seed=seed * 1000 + i) for i, env in enumerate(self.envs)]
         self.episodes = [defaultdict(list) for _ in self.envs]
         self.state = self.policy.initial(len(self.envs))
-        self.counts = {"env_steps": 0, "episodes": 0}
 
     def _make_env(self, task: str, index: int):
         return make_env(task, self.obs_mode, self.time_limit, seed=self.seed * 1000 + index,
                         action_dim=self.action_dim)
 
     def set_weights(self, version: int, state: dict[str, torch.Tensor]) -> int:
-        """Copies newer weights in place (a compiled or shared module keeps its tensors)."""
+        """Takes weights newer than the ones held; returns the version now held."""
         if version > self.version:
-            with torch.no_grad():
-                for name, tensor in self.policy.state_dict().items():
-                    tensor.copy_(state[name])
+            self.policy.load_acting_weights(state)
             self.version = version
         return self.version
 
@@ -57,8 +55,10 @@ class EnvWorker:
         self.task = task
 
     def run(self, steps: int) -> dict:
-        """Steps every environment `steps` times; returns counts and finished-episode returns."""
-        returns = []
+        """Steps every environment `steps` times. Returns what this call finished: env steps of
+        the episodes inserted (the steps of unfinished ones count when they finish), their
+        returns, and the weight version and task now held."""
+        returns, env_steps = [], 0
         for _ in range(steps):
             actions = self._act()
             for i, env in enumerate(self.envs):
@@ -66,11 +66,12 @@ class EnvWorker:
                 for key, value in step.items():
                     self.episodes[i][key].append(value)
                 if step["is_last"]:
+                    env_steps += len(self.episodes[i]["is_first"]) - 1
                     returns.append(self._finish(i))
                     continue
                 self.steps[i] = env.step(int(actions[i]))
-                self.counts["env_steps"] += 1
-        return {**self.counts, "returns": returns, "version": self.version, "task": self.task}
+        return {"env_steps": env_steps, "episodes": len(returns), "returns": returns,
+                "version": self.version, "task": self.task, "pid": os.getpid()}
 
     def _act(self) -> np.ndarray:
         if self.version == 0:
@@ -87,8 +88,7 @@ class EnvWorker:
         if self.score_episodes and self.version > 0:
             score = self.policy.score(*(torch.as_tensor(episode[k])
                                         for k in ("obs", "action", "is_first")))
-        self.replay.insert([episode], metadata={"task": self.task}, scores=[score])
-        self.counts["episodes"] += 1
+        self.replay.insert([episode], metadata={"task": self.env_tasks[i]}, scores=[score])
         if self.env_tasks[i] != self.task:
             self.envs[i].close()
             self.env_tasks[i] = self.task

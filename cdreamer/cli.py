@@ -1,10 +1,13 @@
 """`cdreamer <command> ...`: dispatches to each component's own command line."""
 
+import importlib
 import sys
 
 COMMANDS = {
-    "replay-server": ("replay_server.cli", "run the standalone replay server"),
-    "learner": ("learner.cli", "train the Dreamer learner from a replay server"),
+    "train": ("cdreamer.train:train", "train on a task sequence: every component, one command"),
+    "resume": ("cdreamer.train:resume", "continue a stopped or killed run from its run dir"),
+    "replay-server": ("replay_server.cli:main", "run the standalone replay server"),
+    "learner": ("learner.cli:main", "train the Dreamer learner from a replay server"),
 }
 
 
@@ -16,5 +19,5 @@ def main(argv: list[str] | None = None) -> None:
         if argv and argv[0] not in ("-h", "--help"):
             sys.exit(f"cdreamer: unknown command {argv[0]!r}")
         sys.exit(0 if argv else 2)
-    module = __import__(COMMANDS[argv[0]][0], fromlist=["main"])
-    module.main(argv[1:])
+    module, function = COMMANDS[argv[0]][0].split(":")
+    getattr(importlib.import_module(module), function)(argv[1:])

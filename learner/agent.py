@@ -40,7 +40,11 @@ class Policy(nn.Module):
         action = self.actor.act(self.rssm.feat(post), sample)
         return (post, action), action
 
-
+    def load_acting_weights(self, state: dict[str, torch.Tensor]) -> None:
+        """Copies a learner's `acting_weights()` in place (a compiled module keeps its tensors)."""
+        with torch.no_grad():
+            for name, tensor in self.state_dict().items():
+                tensor.copy_(state[name])
     @torch.inference_mode()
     def score(self, obs: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor) -> float:
         """An episode's (obs [T, ...], action [T, A], is_first [T]) ensemble disagreement,

@@ -54,7 +54,10 @@ def _merge(base: dict, update: Mapping, where: str) -> None:
 
 
 def _coerce(default, value, path: str):
-    """The value in the default's type; ints are accepted where floats are expected."""
+    """The value in the default's type; ints are accepted where floats are expected, and a
+    single value where a list is (`--set run.tasks=MiniGrid-Empty-5x5-v0`)."""
+    if isinstance(default, list):
+        return list(value) if isinstance(value, (list, tuple)) else [value]
     if isinstance(default, bool) or isinstance(value, bool):
         if not (isinstance(default, bool) and isinstance(value, bool)):
             raise ValueError(f"{path}: expected {type(default).__name__}, got {value!r}")
@@ -94,6 +97,15 @@ def load(presets: Iterable[str] = (), overrides: Iterable[str] = (),
     return validate(Config(data))
 
 
+def from_snapshot(snapshot: Mapping, overrides: Iterable[str] = (), path: Path = PRESETS) -> Config:
+    """A config a run saved (`to_dict()`), merged onto the defaults and checked again."""
+    data = yaml.safe_load(path.read_text())["defaults"]
+    _merge(data, snapshot, "")
+    for text in overrides:
+        _merge(data, parse_override(text), "")
+    return validate(Config(data))
+
+
 def validate(config: Config) -> Config:
     checks = {
         "algo": config.algo in ("dreamerv2", "dreamerv3"),
@@ -108,6 +120,17 @@ def validate(config: Config) -> Config:
         "behavior.lam": 0 <= config.behavior.lam <= 1,
         "behavior.slow_critic_mix": 0 < config.behavior.slow_critic_mix <= 1,
         "plan2explore.ensemble": config.plan2explore.ensemble > 1,
+        "run.tasks": len(config.run.tasks) > 0 and all(isinstance(t, str) for t in config.run.tasks),
+        "run.steps_per_task": all(isinstance(s, int) and s > 0 for s in config.run.steps_per_task),
+        "run.obs_mode": config.run.obs_mode in ("pixels", "symbolic"),
+        "run.actor_cpus": config.run.actor_cpus >= 0,
+        "run.learner_cpus": config.run.learner_cpus > 0,
+        "run.learner_gpus": config.run.learner_gpus >= 0,
+        "replay.prefill": config.replay.prefill >= 0,
+        **{f"run.{k}": config.run[k] > 0 for k in
+           ("cycles", "time_limit", "actors", "envs_per_actor", "chunk_steps", "max_lead")},
+        **{f"{k}": config[k.split(".")[0]][k.split(".")[1]] > 0 for k in
+           ("replay.capacity_steps", "eval.every", "eval.episodes")},
         **{f"model.{k}": config.model[k] > 0 for k in
            ("deter", "stoch", "classes", "units", "layers", "cnn_depth", "embed", "grid_embed",
             "grid_values")},

@@ -6,13 +6,14 @@
 Runs as a plain process (`python -m learner`) or inside a Ray actor (issue 4). Updates are
 paced against the env steps the replay server has received: at most
 `train_ratio / (B * T)` updates per inserted step, so the replay ratio does not depend on
-machine speed. Policy weights go to a publisher every `publish_every` updates with a
+machine speed; the first `replay.prefill` steps (random acting) earn no updates. Policy weights go to a publisher every `publish_every` updates with a
 monotonically increasing version; checkpoints hold model, optimisers, counters and RNGs.
 """
 
 import json
 import logging
 import os
+import threading
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -80,6 +81,8 @@ class Learner:
         self.publish = publisher or FilePublisher(self.run_dir / "weights")
         self.counters = {"updates": 0, "version": 0, "replayed_steps": 0}
         self._env_steps = 0  # env steps the replay server had received when last asked
+        self._boundary = threading.Event()  # set from another thread, applied between updates
+        self.last_metrics: dict = {}  # the latest logged record
         self.checkpoints = self.run_dir / "checkpoints"
         self.checkpoints.mkdir(exist_ok=True)
         self._resume()
@@ -111,6 +114,9 @@ class Learner:
                     break
                 batch = self._to_device(next(batches))
                 waited += time.monotonic() - t0
+                if self._boundary.is_set():
+                    self._boundary.clear()
+                    self.agent.task_boundary()
                 metrics = self._train(batch)
                 self.counters["updates"] += 1
                 self.counters["replayed_steps"] += steps_per_batch
@@ -135,7 +141,8 @@ class Learner:
     def _wait_for_ratio(self, steps_per_batch: int, should_stop) -> int | None:
         """Blocks until one more update keeps replayed <= train_ratio x env steps received;
         returns the env steps received (None if asked to stop while waiting)."""
-        needed = (self.counters["replayed_steps"] + steps_per_batch) / self.config.train_ratio
+        cfg = self.config
+        needed = cfg.replay.prefill + (self.counters["replayed_steps"] + steps_per_batch) / cfg.train_ratio
         while self._env_steps < needed:  # ask the server only once the known count is used up
             if should_stop():
                 return None
@@ -161,6 +168,7 @@ class Learner:
                   "version": self.counters["version"], **metrics}
         with open(self.run_dir / "learner_metrics.jsonl", "a") as f:
             f.write(json.dumps(record) + "\n")
+        self.last_metrics = record
         log.info("update %d: wm %.3f, imagined return %.3f, %.2f updates/s", record["updates"],
                  metrics.get("world_model_loss", float("nan")),
                  metrics.get("task_imagined_return", float("nan")), metrics["updates_per_s"])
@@ -176,8 +184,9 @@ class Learner:
         return self.counters["version"]
 
     def task_boundary(self) -> None:
-        """The orchestrator's signal that the task changed (only the L2 baseline uses it)."""
-        self.agent.task_boundary()
+        """The orchestrator's signal that the task changed (only the L2 baseline uses it).
+        Safe from another thread: it takes effect before the next update."""
+        self._boundary.set()
 
     def _checkpoint_paths(self) -> list[Path]:
         return sorted(self.checkpoints.glob("learner-*.pt"))
@@ -207,6 +216,7 @@ class Learner:
         torch.set_rng_state(state["torch_rng"])
         np.random.set_state(state["numpy_rng"])
         log.info("resumed from %s at update %d", paths[-1], self.counters["updates"])
+        self.publish_weights()  # actors act with the resumed policy, not at random
 
     def close(self) -> None:
         self.replay.close()

@@ -1,7 +1,9 @@
-# The learner's settings: `defaults`, then named presets applied left to right, then dotted
+# A run's settings: `defaults`, then named presets applied left to right, then dotted
 # overrides (`--set behavior.horizon=10`). A preset may only set keys that `defaults` has.
+# The learner reads the model/loss sections; `cdreamer train` reads `run`, `replay` and `eval`.
 defaults:
   seed: 0
+  method: ""               # a short label of the configuration for reports; "" derives one
   device: cpu              # cpu | cuda | cuda:N
   precision: float32       # float32 | bf16 (autocast, CUDA only)
   compile: false           # torch.compile the train step (CUDA)
@@ -61,6 +63,28 @@ defaults:
     checkpoint_every: 1000
     log_every: 100
     prefetch: 4
+  run:
+    tasks: [minigrid3]     # Gymnasium ids and/or sequence names (actors/envs.py TASK_SEQUENCES)
+    steps_per_task: [750000]  # env steps of each task: one value for all, or one per task
+    cycles: 1              # times the whole sequence is trained
+    obs_mode: pixels       # pixels | symbolic
+    time_limit: 100        # env steps per episode; hitting it is truncation
+    actors: 2              # Ray actor workers
+    envs_per_actor: 4      # environments each worker steps, batched through one policy call
+    chunk_steps: 25        # env steps per worker call; weights and task change between calls
+    max_lead: 1000         # env steps the actors may run ahead of the learner's train ratio
+    actor_cpus: 0.5        # Ray resources of each worker ...
+    learner_cpus: 1.0      # ... and of the learner (its torch threads)
+    learner_gpus: 0.0
+  replay:
+    capacity_steps: 2000000
+    admission: fifo        # fifo | reservoir | coverage | random_evict
+    sampling: uniform      # uniform | recent | reward | uncertainty
+    prefill: 10000         # env steps of random acting before the first update
+    fsync: true            # fsync every stored episode (off: faster, lost on power failure)
+  eval:
+    every: 10000           # env steps between evaluations of every task
+    episodes: 10           # episodes per task (greedy policy, fixed seeds, own envs)
 
 # Loss details (sizes come from the size presets below).
 dreamerv2:
@@ -83,7 +107,7 @@ dreamerv3:
     return_norm: true
 
 # Sizes. XS/S/M have DreamerV3's GRU, dense and CNN widths (all 32 x 32 latents).
-tiny:
+tiny: &tiny
   batch_size: 4
   batch_length: 16
   model: {deter: 128, units: 128, layers: 2, cnn_depth: 8, embed: 128, grid_embed: 8}
@@ -102,3 +126,34 @@ minihack:
 p2e:
   plan2explore: {enabled: true}
   world_model: {recon_only: true}
+
+# The paper's task sequences (DreamerV2 settings are the defaults). Add `p2e` for Plan2Explore
+# and `--set replay.admission=reservoir` (etc.) for a replay strategy.
+minigrid3:
+  run: {tasks: [minigrid3], steps_per_task: [750000], obs_mode: pixels}
+  replay: {capacity_steps: 2000000}
+  eval: {every: 10000}
+minihack4:
+  behavior: {actor_lr: 1.0e-4, critic_lr: 1.0e-4}
+  run: {tasks: [minihack4], steps_per_task: [1000000], obs_mode: pixels}
+  replay: {capacity_steps: 1000000}
+  eval: {every: 50000}
+minihack8:
+  behavior: {actor_lr: 1.0e-4, critic_lr: 1.0e-4}
+  run: {tasks: [minihack8], steps_per_task: [1000000], obs_mode: pixels}
+  replay: {capacity_steps: 2000000}
+  eval: {every: 50000}
+
+# CPU scale for 2 cores: symbolic observations, the tiny model, small budgets.
+minigrid3-cpu:
+  <<: *tiny
+  run: {tasks: [MiniGrid-DoorKey-5x5-v0, MiniGrid-SimpleCrossingS9N1-v0, MiniGrid-LavaCrossingS9N1-v0],
+        steps_per_task: [30000], obs_mode: symbolic, envs_per_actor: 4}
+  replay: {capacity_steps: 100000, prefill: 2000, fsync: false}
+  eval: {every: 5000, episodes: 10}
+minihack4-cpu:
+  <<: *tiny
+  behavior: {actor_lr: 1.0e-4, critic_lr: 1.0e-4}
+  run: {tasks: [minihack4], steps_per_task: [30000], obs_mode: symbolic, envs_per_actor: 2}
+  replay: {capacity_steps: 100000, prefill: 2000, fsync: false}
+  eval: {every: 10000, episodes: 5}

@@ -1,12 +1,7 @@
 """Real replay server processes on free ports, and episode makers."""
 
-import os
-import re
-import select
 import signal
 import subprocess
-import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,9 +9,7 @@ import numpy as np
 import pytest
 
 from replay_server.client import ReplayClient
-
-LISTENING = re.compile(r"listening on (\S+):(\d+)")
-
+from replay_server.process import launch, wait_listening
 
 @dataclass
 class ServerProcess:
@@ -34,26 +27,6 @@ class ServerProcess:
 
     def stderr(self) -> str:
         return self.proc.stderr.read() if self.proc.poll() is not None else ""
-
-
-def launch(data_dir: Path, *flags: str, env: dict | None = None) -> subprocess.Popen:
-    command = [sys.executable, "-m", "replay_server", "--port", "0", "--data-dir", str(data_dir),
-               *flags]
-    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, **(env or {})})
-
-
-def wait_listening(proc: subprocess.Popen, timeout: float = 30) -> str:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        ready, _, _ = select.select([proc.stdout], [], [], 0.1)
-        if ready:
-            line = proc.stdout.readline()
-            if match := LISTENING.search(line):
-                return f"{match[1]}:{match[2]}"
-        if proc.poll() is not None:
-            raise RuntimeError(f"server exited with {proc.returncode}: {proc.stderr.read()}")
-    raise TimeoutError("server did not print its address")
 
 
 @pytest.fixture

@@ -24,7 +24,7 @@ def test_workers_insert_labelled_episodes_and_take_newer_weights(ray_local, star
     worker = RemoteEnvWorker.remote(DOORKEY, config.to_dict(), server.address, num_envs=2,
                                     obs_mode="symbolic", time_limit=20, seed=1)
     counts = ray.get(worker.run.remote(45))  # random actions: 2 episodes per env of 21 steps
-    assert counts["episodes"] == 4 and counts["version"] == 0
+    assert counts["episodes"] == 4 and counts["env_steps"] == 4 * 20 and counts["version"] == 0
     with server.client() as client:
         info = client.info(group_by="task")
     assert info["episodes_by_group"] == {DOORKEY: 4} and info["steps_by_group"] == {DOORKEY: 84}

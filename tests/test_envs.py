@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from actors.envs import TASK_SEQUENCES, collect, make_env, union_actions
+from actors.envs import TASK_SEQUENCES, collect, make_env, sequence_spec
 
 MINIGRID_TASKS = sorted(set(TASK_SEQUENCES["minigrid3"] + TASK_SEQUENCES["minigrid3-9x9"]))
 SHAPES = {
@@ -92,9 +92,13 @@ def test_construction_seed_applies_to_first_reset():
     np.testing.assert_array_equal(a.reset()["obs"], b.reset(seed=4)["obs"])
 
 
-def test_union_actions_and_wrapping():
-    assert union_actions(TASK_SEQUENCES["minigrid3"]) == 7
-    assert union_actions(["MiniGrid-DoorKey-8x8-v0", "MiniHack-River-v0"]) == 8
+def test_sequence_spec_and_action_wrapping():
+    assert sequence_spec(TASK_SEQUENCES["minigrid3"], "symbolic") == ((7, 7, 3), "uint8", 7)
+    assert sequence_spec(["MiniGrid-DoorKey-8x8-v0", "MiniHack-River-v0"]) == ((64, 64, 3), "uint8", 8)
+    with pytest.raises(ValueError, match="run.tasks: the tasks' symbolic observations differ"):
+        sequence_spec(["MiniGrid-DoorKey-8x8-v0", "MiniHack-River-v0"], "symbolic")
+    with pytest.raises(ValueError, match="run.tasks: 'MiniGrid-Nope-v0' cannot be made"):
+        sequence_spec(["MiniGrid-Nope-v0"])
     env = make_env("MiniGrid-DoorKey-8x8-v0", "symbolic", seed=0, action_dim=8)
     env.reset()
     step = env.step(7)  # executed as 7 % 7 = 0, recorded as index 7

@@ -18,7 +18,8 @@ from tests.conftest import make_episode
 
 TINY = ["batch_size=4", "batch_length=16", "model.deter=32", "model.units=32", "model.stoch=4",
         "model.classes=4", "model.embed=32", "model.layers=1", "learner.publish_every=2",
-        "learner.checkpoint_every=2", "learner.log_every=2", "learner.prefetch=2"]
+        "learner.checkpoint_every=2", "learner.log_every=2", "learner.prefetch=2",
+        "replay.prefill=0"]
 
 
 def episode(steps, rng):
@@ -56,30 +57,33 @@ def test_trains_publishes_versions_and_resumes_exactly(replay, tmp_path):
     learner.close()
 
     resumed = Learner(config, tmp_path, replay.address)
-    assert resumed.counters == {"updates": 4, "version": 2, "replayed_steps": 4 * 64}
+    # a resumed learner publishes its weights at once (version 3), so actors need not wait
+    assert resumed.counters == {"updates": 4, "version": 3, "replayed_steps": 4 * 64}
+    assert torch.load(tmp_path / "weights" / "policy.pt", weights_only=False)["version"] == 3
     for key, value in resumed.agent.optimizers["world_model"].state_dict()["state"][0].items():
         torch.testing.assert_close(value, saved_adam[key], rtol=0, atol=0)
     resumed.run(max_updates=6)
-    assert resumed.counters["updates"] == 6 and resumed.counters["version"] == 3
+    assert resumed.counters["updates"] == 6 and resumed.counters["version"] == 4
     resumed.close()
 
 
 def test_updates_are_paced_by_the_train_ratio(replay, tmp_path):
-    # 200 env steps x ratio 1.0 / 64 steps per batch: 3 updates, then it waits for more data.
-    config = load(["dreamerv2", "tiny"], TINY + ["train_ratio=1.0"])
+    # (200 env steps - 72 of prefill) x ratio 1.0 / 64 steps per batch: 2 updates, then it
+    # waits for more data.
+    config = load(["dreamerv2", "tiny"], TINY + ["train_ratio=1.0", "replay.prefill=72"])
     learner = Learner(config, tmp_path, replay.address)
     done = threading.Event()
     thread = threading.Thread(target=learner.run, kwargs={"should_stop": done.is_set})
     thread.start()
     time.sleep(6)
-    assert learner.counters["updates"] == 3
+    assert learner.counters["updates"] == 2
     with replay.client() as client:  # 64 more env steps allow exactly one more update
         client.insert([episode(32, np.random.default_rng(1)) for _ in range(2)])
     end = time.monotonic() + 30
-    while learner.counters["updates"] < 4 and time.monotonic() < end:
+    while learner.counters["updates"] < 3 and time.monotonic() < end:
         time.sleep(0.1)
     time.sleep(1.0)
-    assert learner.counters["updates"] == 4
+    assert learner.counters["updates"] == 3
     done.set()
     thread.join(30)
     learner.close()

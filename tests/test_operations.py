@@ -16,7 +16,8 @@ from grpc_reflection.v1alpha.proto_reflection_descriptor_database import (
 
 from replay_server.proto import replay_pb2, replay_pb2_grpc
 from replay_server.tensors import to_tensor
-from tests.conftest import make_episode, wait_listening
+from replay_server.process import wait_listening
+from tests.conftest import make_episode
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -97,7 +98,7 @@ def test_sigterm_drains_in_flight_inserts_and_restarts_exactly(start_server):
     sent_first = threading.Event()
 
     def slow_stream():  # an insert in flight when SIGTERM arrives
-        for i in range(2):
+        for _ in range(2):
             yield replay_pb2.InsertEpisodesRequest(episodes=[replay_pb2.Episode(
                 fields={k: to_tensor(v) for k, v in make_episode(30, rng).items()})])
             sent_first.set()

@@ -1,0 +1,74 @@
+"""A run's `metrics.jsonl` (one JSON object per line, so a run dir describes itself) and its
+TensorBoard events.
+
+Record kinds and their keys:
+    run     {kind, method, seed, tasks, steps_per_task}   the first line; tasks as trained,
+                                                           repeated per cycle
+    eval    {kind, env_step, task, task_index, episodes, success, return}
+    replay  {kind, env_step, steps_by_task}                the buffer's composition at each eval
+    actors  {kind, env_step, version, task, pid}            each worker's latest, at each eval
+    train   {kind, env_step, updates, ...learner metrics}
+    phase   {kind, env_step, task, phase}                   a task boundary was crossed
+    status  {kind, env_step, event, ...}                    started / resumed / stopped / finished
+"""
+
+import json
+from pathlib import Path
+
+from torch.utils.tensorboard import SummaryWriter
+
+RECORD_KEYS = {
+    "run": {"kind", "method", "seed", "tasks", "steps_per_task"},
+    "eval": {"kind", "env_step", "task", "task_index", "episodes", "success", "return"},
+    "replay": {"kind", "env_step", "steps_by_task"},
+}
+
+
+def read_records(path: Path) -> list[dict]:
+    """Every whole record of a metrics.jsonl; a torn last line (a killed run) is skipped."""
+    records = []
+    with open(path) as f:
+        for line in f:
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return records
+
+
+class RunLog:
+    def __init__(self, run_dir: Path):
+        self.path = Path(run_dir) / "metrics.jsonl"
+        self._file = open(self.path, "a")
+        self._tb = SummaryWriter(str(Path(run_dir) / "tb"))
+
+    def write(self, record: dict) -> None:
+        expected = RECORD_KEYS.get(record["kind"])
+        assert expected is None or set(record) == expected, (record["kind"], sorted(record))
+        self._file.write(json.dumps(record) + "\n")
+        self._file.flush()
+        self._scalars(record)
+
+    def _scalars(self, record: dict) -> None:
+        kind, step = record["kind"], record.get("env_step", 0)
+        if kind == "eval":
+            for key in ("success", "return"):
+                self._tb.add_scalar(f"eval_{key}/{record['task']}", record[key], step)
+        elif kind == "replay":
+            total = max(sum(record["steps_by_task"].values()), 1)
+            for task, steps in record["steps_by_task"].items():
+                self._tb.add_scalar(f"replay_share/{task}", steps / total, step)
+        elif kind == "train":
+            for key, value in record.items():
+                if isinstance(value, (int, float)) and key not in ("env_step", "kind"):
+                    self._tb.add_scalar(f"train/{key}", value, step)
+
+    def close(self) -> None:
+        self._file.close()
+        self._tb.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,349 @@
+"""The orchestrator: one continual run on a Ray cluster, driven from this process.
+
+    run = Run.create(config, "runs/a")     # Run.open("runs/a") continues one
+    run.start()                            # Ray, replay server, workers, learner, evaluator
+    run.drive(should_stop=stop.is_set)     # until the schedule ends or should_stop()
+    run.stop()
+
+- The replay server counts env steps for everyone: the global count is its steps received
+  minus episodes received (each episode has one first step no action led to). The task
+  schedule, evaluations and resume all read that one count, so a resumed run counts no step
+  twice (steps of episodes unfinished at a kill were never inserted, so never counted).
+- Workers step their envs in calls of `run.chunk_steps`; Ray runs one actor's calls in order,
+  so newer weights and a new task are taken between calls, never mid-step.
+- Workers stay within `run.max_lead` env steps of what the learner's updates account for
+  (prefill + replayed steps / train_ratio): the replay ratio holds when the learner is slower.
+- At every multiple of `eval.every` env steps and at the end, the evaluator runs on every task;
+  workers wait if they would pass the next evaluation point while one is still running.
+"""
+
+import json
+import logging
+import subprocess
+from pathlib import Path
+
+import ray
+import yaml
+from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+from tqdm import tqdm
+
+from actors.envs import sequence_spec
+from actors.evaluator import RemoteEvaluator
+from actors.schedule import TaskSchedule, from_config
+from actors.worker import RemoteEnvWorker
+from cdreamer.records import RunLog, read_records
+from learner.config import Config, from_snapshot
+from learner.remote import RemoteLearner
+from replay_server.admission import ADMISSIONS
+from replay_server.client import ReplayClient
+from replay_server.process import launch, wait_listening
+from replay_server.sampling import SAMPLINGS
+
+log = logging.getLogger("cdreamer")
+POLL_S = 0.1
+
+
+class RunError(RuntimeError):
+    """A component failed; the message says which and why (no traceback cascade)."""
+
+
+def method_label(config: Config) -> str:
+    """config.method, or one derived from what distinguishes runs: algorithm, Plan2Explore,
+    replay admission and sampling."""
+    if config.method:
+        return config.method
+    parts = [config.algo + ("+p2e" if config.plan2explore.enabled else ""), config.replay.admission]
+    return "/".join(parts + ([config.replay.sampling] if config.replay.sampling != "uniform" else []))
+
+
+def check(config: Config) -> TaskSchedule:
+    """What config validation alone cannot see: task ids, replay rule names, their combinations."""
+    schedule = from_config(config.run)
+    for key, names in (("replay.admission", ADMISSIONS), ("replay.sampling", SAMPLINGS)):
+        value = config.replay[key.split(".")[1]]
+        if value not in names:
+            raise ValueError(f"{key}: {value!r} unknown; choose from {sorted(names)}")
+    if config.replay.sampling == "uncertainty" and not config.plan2explore.enabled:
+        raise ValueError("replay.sampling: uncertainty needs Plan2Explore's scores "
+                         "(add the p2e preset or plan2explore.enabled=true)")
+    return schedule
+
+
+class Run:
+    def __init__(self, run_dir: Path, config: Config):
+        self.dir, self.config = Path(run_dir), config
+        self.schedule = check(config)
+        self.obs_shape, self.obs_dtype, self.action_dim = sequence_spec(
+            list(self.schedule.tasks), config.run.obs_mode)
+        self.settings = json.loads((self.dir / "run.json").read_text())
+        self.server: subprocess.Popen | None = None
+        self.replay: ReplayClient | None = None
+        self.log: RunLog | None = None
+        self._ray_started = False
+
+    @classmethod
+    def create(cls, config: Config, run_dir: str | Path, replay_address: str | None = None,
+               token: str | None = None) -> "Run":
+        run_dir = Path(run_dir)
+        if (run_dir / "metrics.jsonl").exists():
+            raise ValueError(f"--run-dir: {run_dir} already holds a run; continue it with "
+                             f"`cdreamer resume {run_dir}` or choose another directory")
+        schedule = check(config)
+        if replay_address is not None:
+            _probe(replay_address, token).close()
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.yaml").write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
+        (run_dir / "run.json").write_text(json.dumps({"replay_address": replay_address,
+                                                      "token": token}))
+        run = cls(run_dir, config)
+        phases = schedule.phases
+        with RunLog(run_dir) as records:
+            records.write({"kind": "run", "method": method_label(config), "seed": config.seed,
+                           "tasks": [p[0] for p in phases],
+                           "steps_per_task": [p[2] - p[1] for p in phases]})
+        return run
+
+    @classmethod
+    def open(cls, run_dir: str | Path) -> "Run":
+        run_dir = Path(run_dir)
+        if not (run_dir / "config.yaml").exists() or not (run_dir / "metrics.jsonl").exists():
+            raise ValueError(f"RUN_DIR: {run_dir} holds no run (no config.yaml and metrics.jsonl)")
+        return cls(run_dir, from_snapshot(yaml.safe_load((run_dir / "config.yaml").read_text())))
+
+    # ----- start and stop
+
+    def start(self, ray_address: str | None = None, num_cpus: int | None = None) -> None:
+        cfg, run = self.config, self.config.run
+        self.log = RunLog(self.dir)
+        address = self._start_replay(cluster=ray_address is not None)
+        self.env_steps = self._env_steps()
+        if not ray.is_initialized():
+            ray.init(address=ray_address, num_cpus=None if ray_address else num_cpus,
+                     include_dashboard=False, log_to_driver=False)
+            self._ray_started = True
+        config, token = cfg.to_dict(), self.settings["token"]
+        self.phase = self.schedule.phase_at(self.env_steps)
+        task = self.schedule.phases[self.phase][0]
+        self.workers = [RemoteEnvWorker.options(
+            num_cpus=run.actor_cpus, max_restarts=-1, max_task_retries=0).remote(
+                task, config, address, num_envs=run.envs_per_actor, obs_mode=run.obs_mode,
+                time_limit=run.time_limit, action_dim=self.action_dim, seed=cfg.seed * 100 + i,
+                token=token, score_episodes=cfg.replay.sampling == "uncertainty")
+            for i in range(run.actors)]
+        here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
+        self.learner = RemoteLearner.options(
+            num_cpus=run.learner_cpus, num_gpus=run.learner_gpus, scheduling_strategy=here).remote(
+                config, str(self.dir), address, token=token, connect_timeout=600.0,
+                threads=max(1, int(run.learner_cpus)))
+        self.evaluator = RemoteEvaluator.options(num_cpus=0).remote(
+            list(self.schedule.tasks), config, run.obs_mode, run.time_limit, self.action_dim,
+            cfg.eval.episodes, cfg.seed)
+        self.learner_done = self.learner.run.remote()
+        evals = [r["env_step"] for r in read_records(self.log.path) if r["kind"] == "eval"]
+        self.next_eval = max(evals) + cfg.eval.every if evals else 0
+        self.version, self.weights, self.pending_eval = 0, None, None
+        self.done = bool(evals) and max(evals) >= self.schedule.total_steps
+        self.runs = {w.run.remote(run.chunk_steps): i for i, w in enumerate(self.workers)}
+        self.polls = {"weights": self.learner.weights.remote(), "status": self.learner.status.remote()}
+        self.status, self.latest_success, self.worker_state = {}, {}, [{} for _ in self.workers]
+        self.restarting: set[int] = set()
+        self.log.write({"kind": "status", "env_step": self.env_steps,
+                        "event": "resumed" if evals else "started", "replay_address": address,
+                        "replay_pid": self.server.pid if self.server else None})
+
+    def _start_replay(self, cluster: bool) -> str:
+        address = self.settings["replay_address"]
+        if address is None:
+            cfg = self.config.replay
+            flags = ["--capacity-steps", str(cfg.capacity_steps), "--admission", cfg.admission,
+                     "--sampling", cfg.sampling, "--seed", str(self.config.seed),
+                     *(["--host", "0.0.0.0"] if cluster else []),
+                     *([] if cfg.fsync else ["--no-fsync"]),
+                     *(["--auth-token", self.settings["token"]] if self.settings["token"] else [])]
+            (self.dir / "logs").mkdir(exist_ok=True)
+            with open(self.dir / "logs" / "replay_server.log", "a") as err:
+                self.server = launch(self.dir / "replay", *flags, stderr=err, new_session=True)
+            try:
+                address = wait_listening(self.server, timeout=120)
+            except (RuntimeError, TimeoutError) as e:
+                raise RunError(f"{e} (log: {self.dir / 'logs' / 'replay_server.log'})") from None
+            if cluster:  # reachable from the other nodes
+                address = f"{ray.util.get_node_ip_address()}:{address.rsplit(':', 1)[1]}"
+        self.replay = _probe(address, self.settings["token"])
+        return address
+
+    def _env_steps(self) -> int:
+        info = self.replay.info()
+        self.info = info
+        return info["steps_received"] - info["episodes_received"]
+
+    def stop(self, event: str = "stopped") -> None:
+        """Stops every component, learner checkpoint and replay data first; resumable."""
+        if self.log is None:
+            return
+        if hasattr(self, "learner"):
+            self.learner.stop.remote()
+            try:
+                ray.get(self.learner_done, timeout=300)
+            except (ray.exceptions.RayError, TimeoutError) as e:
+                log.warning("learner did not stop cleanly: %s", _cause(e))
+            for actor in [*self.workers, self.evaluator, self.learner]:
+                ray.kill(actor, no_restart=True)
+        if self.replay is not None:
+            try:
+                self.log.write({"kind": "status", "env_step": self._env_steps(), "event": event})
+                if self.server is not None:
+                    self.replay.checkpoint()
+            finally:
+                self.replay.close()
+        if self.server is not None and self.server.poll() is None:
+            self.server.terminate()
+            self.server.wait(60)
+        if self._ray_started:
+            ray.shutdown()
+        self.log.close()
+        self.log = None
+
+    # ----- the loop
+
+    def drive(self, should_stop=lambda: False, progress: bool = True) -> None:
+        total = self.schedule.total_steps
+        with tqdm(total=total, initial=min(self.env_steps, total), unit="step", smoothing=0.1,
+                  mininterval=1.0, disable=not progress, dynamic_ncols=True) as bar:
+            while not self.done and not should_stop():
+                before = self.env_steps
+                self._step()
+                bar.update(min(self.env_steps, total) - min(before, total))
+                bar.set_postfix_str(self._postfix(), refresh=False)
+
+    def _step(self) -> None:
+        self.env_steps = self._env_steps()
+        self._poll_learner()
+        self._follow_schedule()
+        self._evaluate()
+        self._submit_runs()
+        waiting = [*self.runs, *self.polls.values(), self.learner_done,
+                   *([self.pending_eval[1]] if self.pending_eval else [])]
+        ready, _ = ray.wait(waiting, num_returns=1, timeout=POLL_S)
+        for ref in ready:
+            if ref in self.runs:
+                self._finish_run(ref)
+        if self.learner_done in ready:
+            raise RunError(f"the learner stopped: {_cause_of(self.learner_done)}")
+
+    def _poll_learner(self) -> None:
+        if _ready(self.polls["weights"]):
+            version, weights = ray.get(self.polls["weights"])
+            if version > self.version:
+                self.version, self.weights = version, weights
+                for worker in self.workers:
+                    worker.set_weights.remote(version, weights)
+            self.polls["weights"] = self.learner.weights.remote()
+        if _ready(self.polls["status"]):
+            status = ray.get(self.polls["status"])
+            metrics = status["last_metrics"]
+            if metrics and metrics["updates"] != self.status.get("last_metrics", {}).get("updates"):
+                self.log.write({**metrics, "kind": "train", "env_step": self.env_steps})
+            self.status = status
+            self.polls["status"] = self.learner.status.remote()
+
+    def _follow_schedule(self) -> None:
+        phase = self.schedule.phase_at(self.env_steps)
+        if phase != self.phase:
+            self.phase, task = phase, self.schedule.phases[phase][0]
+            for worker in self.workers:
+                worker.set_task.remote(task)
+            self.learner.task_boundary.remote()
+            self.log.write({"kind": "phase", "env_step": self.env_steps, "task": task, "phase": phase})
+
+    def _evaluate(self) -> None:
+        total = self.schedule.total_steps
+        if self.pending_eval and _ready(self.pending_eval[1]):
+            point, ref, groups = self.pending_eval
+            self.pending_eval = None
+            self.log.write({"kind": "replay", "env_step": point, "steps_by_task": groups})
+            self.log.write({"kind": "actors", "env_step": point, **{
+                key: [w.get(key) for w in self.worker_state] for key in ("version", "task", "pid")}})
+            for record in ray.get(ref):
+                self.log.write({"kind": "eval", "env_step": point, **record})
+                self.latest_success[record["task"]] = record["success"]
+            if point >= total:
+                self.done = True
+        point = min(self.next_eval, total)
+        if self.pending_eval is None and self.env_steps >= point and not self.done:
+            groups = self.replay.info(group_by="task")["steps_by_group"]
+            self.pending_eval = (point, self.evaluator.evaluate.remote(self.weights), groups)
+            self.next_eval = (point // self.config.eval.every + 1) * self.config.eval.every
+            if point >= total:
+                self.next_eval = total + 1  # only the final one is left
+
+    def _submit_runs(self) -> None:
+        cfg = self.config
+        learned = cfg.replay.prefill + self.status.get("replayed_steps", 0) / cfg.train_ratio
+        limit = min(self.schedule.total_steps, learned + cfg.run.max_lead)
+        if self.pending_eval:  # do not pass the next evaluation point while one runs
+            limit = min(limit, self.next_eval)
+        busy = set(self.runs.values())
+        if self.env_steps < limit:
+            for i, worker in enumerate(self.workers):
+                if i not in busy:
+                    self.runs[worker.run.remote(cfg.run.chunk_steps)] = i
+
+    def _finish_run(self, ref) -> None:
+        i = self.runs.pop(ref)
+        try:
+            self.worker_state[i] = ray.get(ref)
+        except ray.exceptions.RayActorError as e:  # Ray restarts it; calls fail until it is back
+            if i not in self.restarting:
+                self.restarting.add(i)
+                log.warning("worker %d died (%s); Ray restarts it", i, _cause(e))
+                self.log.write({"kind": "status", "env_step": self.env_steps,
+                                "event": "worker_died", "worker": i})
+            return
+        except ray.exceptions.RayTaskError as e:
+            raise RunError(f"worker {i} failed: {_cause(e)}") from None
+        if i in self.restarting:  # back: the restarted actor needs the weights and the task
+            self.restarting.discard(i)
+            self.log.write({"kind": "status", "env_step": self.env_steps,
+                            "event": "worker_restarted", "worker": i,
+                            "pid": self.worker_state[i]["pid"]})
+            if self.weights is not None:
+                self.workers[i].set_weights.remote(self.version, self.weights)
+            self.workers[i].set_task.remote(self.schedule.phases[self.phase][0])
+
+    def _postfix(self) -> str:
+        task = self.schedule.phases[self.phase][0].removeprefix("MiniGrid-").removeprefix("MiniHack-")
+        rate = self.status.get("last_metrics", {}).get("updates_per_s", 0.0)
+        success = " ".join(f"{s:.2f}" for s in self.latest_success.values())
+        return (f"task {task} | updates {self.status.get('updates', 0)} ({rate:.1f}/s) "
+                f"| success [{success}]")
+
+
+def _probe(address: str, token: str | None) -> ReplayClient:
+    client = ReplayClient(address, token=token)
+    try:
+        client.wait_ready(15)
+    except TimeoutError:
+        client.close()
+        raise ConnectionError(f"--replay-address: replay server at {address} unreachable") from None
+    return client
+
+
+def _ready(ref) -> bool:
+    return bool(ray.wait([ref], timeout=0)[0])
+
+
+def _cause(error: Exception) -> str:
+    """The innermost message of a Ray error, without the remote traceback."""
+    cause = getattr(error, "cause", None)
+    if isinstance(cause, BaseException):
+        return f"{type(cause).__name__}: {cause}"
+    return str(error).strip().splitlines()[-1] if str(error).strip() else type(error).__name__
+
+
+def _cause_of(ref) -> str:
+    try:
+        ray.get(ref)
+        return "it returned early"
+    except ray.exceptions.RayError as e:
+        return _cause(e)

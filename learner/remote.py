@@ -1,0 +1,51 @@
+"""The Learner as a Ray actor: trains in one thread while other calls are served beside it.
+
+    learner = RemoteLearner.options(num_cpus=1).remote(config.to_dict(), run_dir, address)
+    done = learner.run.remote()                      # returns when stopped
+    version, weights = ray.get(learner.weights.remote())  # weights: an ObjectRef
+    learner.stop.remote()
+
+Each published version is put into the object store once; actors receive it by reference, so
+a broadcast to A actors is one copy out of the learner.
+"""
+
+import ray
+import torch
+
+from learner.config import Config
+from learner.learner import Learner
+
+
+class LearnerActor:
+    def __init__(self, config: dict, run_dir: str, replay_address: str, token: str | None = None,
+                 connect_timeout: float = 60.0, threads: int = 1):
+        torch.set_num_threads(threads)
+        self._latest: tuple[int, ray.ObjectRef | None] = (0, None)
+        self._stopping = False
+        self.learner = Learner(Config(config), run_dir, replay_address, token=token,
+                               publisher=self._publish, connect_timeout=connect_timeout)
+
+    def _publish(self, version: int, state: dict[str, torch.Tensor]) -> None:
+        self._latest = (version, ray.put(state))  # one assignment: readers see a whole pair
+
+    def run(self, max_updates: int | None = None) -> dict:
+        last = self.learner.run(max_updates, should_stop=lambda: self._stopping)
+        self.learner.close()
+        return last
+
+    def weights(self) -> list:
+        """[version, ObjectRef of the acting weights] (version 0, None before the first)."""
+        return list(self._latest)
+
+    def status(self) -> dict:
+        return {**self.learner.counters, "last_metrics": self.learner.last_metrics}
+
+    def task_boundary(self) -> None:
+        self.learner.task_boundary()
+
+    def stop(self) -> None:
+        """Ends `run` after the current update (it saves a checkpoint first)."""
+        self._stopping = True
+
+
+RemoteLearner = ray.remote(max_concurrency=4)(LearnerActor)

@@ -1,0 +1,175 @@
+"""`cdreamer train` / `cdreamer resume` end to end: real Ray (2 CPUs), a real replay server
+process, the real learner, two actor workers and the evaluator on a short CPU preset."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from cdreamer.records import RECORD_KEYS, read_records
+
+TASKS = ["MiniGrid-DoorKey-5x5-v0", "MiniGrid-SimpleCrossingS9N1-v0", "MiniGrid-LavaCrossingS9N1-v0"]
+STEPS = 600  # per task
+SHORT = ["--num-cpus", "2", "--no-progress"]
+SETTINGS = [f"run.steps_per_task=[{STEPS}]", "run.time_limit=40", "run.chunk_steps=10",
+            "run.max_lead=200", "replay.prefill=200", f"eval.every={STEPS}", "eval.episodes=2",
+            "train_ratio=2", "learner.publish_every=3", "learner.log_every=3",
+            "learner.checkpoint_every=10"]
+
+
+def cdreamer(*args, log):
+    return subprocess.Popen([sys.executable, "-m", "cdreamer", *args], stdout=log, stderr=log,
+                            start_new_session=True)
+
+
+def train(run_dir, log, *extra):
+    return cdreamer("train", "--preset", "minigrid3-cpu", "--run-dir", str(run_dir), *SHORT,
+                    "--set", *SETTINGS, *extra, log=log)
+
+
+def records(run_dir, kind=None):
+    path = run_dir / "metrics.jsonl"
+    found = read_records(path) if path.exists() else []
+    return [r for r in found if kind is None or r["kind"] == kind]
+
+
+def wait_for(run_dir, predicate, proc, timeout=240):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate(records(run_dir)):
+            return
+        assert proc.poll() is None, f"cdreamer exited with {proc.returncode} first"
+        time.sleep(0.5)
+    raise TimeoutError("the run did not get there in time")
+
+
+def evaluated(step):
+    return lambda rs: any(r["kind"] == "eval" and r["env_step"] >= step for r in rs)
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return not open(f"/proc/{pid}/stat").read().split()[2] == "Z"
+
+
+@pytest.fixture
+def log(tmp_path):
+    with open(tmp_path / "cdreamer.log", "w+") as f:
+        yield f
+
+
+def output(log) -> str:
+    log.flush()
+    log.seek(0)
+    return log.read()
+
+
+def test_a_run_trains_evaluates_switches_tasks_and_survives_a_dead_actor(tmp_path, log):
+    run_dir = tmp_path / "run"
+    proc = train(run_dir, log)
+    wait_for(run_dir, lambda rs: any(r["kind"] == "actors" and all(r["pid"]) for r in rs), proc)
+    victim = next(r for r in records(run_dir, "actors") if all(r["pid"]))["pid"][0]
+    os.kill(victim, signal.SIGKILL)  # Ray restarts the worker; the run goes on
+    assert proc.wait(240) == 0, output(log)
+    assert "Traceback" not in output(log)
+
+    run = records(run_dir, "run")
+    assert run == [{"kind": "run", "method": "dreamerv2/fifo", "seed": 0, "tasks": TASKS,
+                    "steps_per_task": [STEPS] * 3}]
+    evals = records(run_dir, "eval")
+    assert all(set(r) == RECORD_KEYS["eval"] for r in evals)
+    points = [0, STEPS, 2 * STEPS, 3 * STEPS]
+    for index, task in enumerate(TASKS):  # every task at every evaluation point, once
+        mine = [r for r in evals if r["task"] == task]
+        assert [r["env_step"] for r in mine] == points
+        assert all(r["task_index"] == index and r["episodes"] == 2 and 0 <= r["success"] <= 1
+                   for r in mine)
+    replay = records(run_dir, "replay")
+    assert [r["env_step"] for r in replay] == points
+    assert set(replay[-1]["steps_by_task"]) == set(TASKS)  # every task's episodes reached it
+    phases = records(run_dir, "phase")
+    assert [(p["task"], p["phase"]) for p in phases] == [(TASKS[1], 1), (TASKS[2], 2)]
+    assert all(STEPS * p["phase"] <= p["env_step"] < STEPS * p["phase"] + 200 for p in phases)
+    actors = records(run_dir, "actors")
+    assert not any(actors[0]["version"])  # random prefill acting before the first weights
+    assert min(actors[-1]["version"]) > max(actors[-2]["version"]) > 0  # newer weights taken
+    assert actors[-1]["task"] == [TASKS[2]] * 2
+    train_records = records(run_dir, "train")
+    assert train_records and train_records[-1]["updates"] > train_records[0]["updates"]
+    status = records(run_dir, "status")
+    assert [s["event"] for s in status] == ["started", "worker_died", "worker_restarted", "finished"]
+    assert status[2]["pid"] != victim
+    assert status[-1]["env_step"] >= 3 * STEPS
+    assert not alive(status[0]["replay_pid"])  # the replay server was stopped
+    assert list((run_dir / "checkpoints").glob("learner-*.pt"))
+    assert list((run_dir / "tb").glob("events.out.tfevents.*"))
+    assert (run_dir / "config.yaml").exists()
+
+
+def test_stop_kill_and_resume_count_every_env_step_once(tmp_path, log, start_server):
+    run_dir = tmp_path / "run"
+    proc = train(run_dir, log)
+    wait_for(run_dir, evaluated(STEPS), proc)
+    proc.send_signal(signal.SIGTERM)  # a clean stop
+    assert proc.wait(120) == 0, output(log)
+    assert f"cdreamer resume {run_dir}" in output(log)
+    stopped = records(run_dir, "status")[-1]
+    assert stopped["event"] == "stopped"
+
+    proc = cdreamer("resume", str(run_dir), *SHORT, log=log)
+    wait_for(run_dir, evaluated(2 * STEPS), proc)
+    resumed = [s for s in records(run_dir, "status") if s["event"] == "resumed"]
+    assert resumed[0]["env_step"] == stopped["env_step"]  # counting goes on from the stop
+    os.killpg(proc.pid, signal.SIGKILL)  # a crash: the driver and everything in its group ...
+    os.kill(resumed[0]["replay_pid"], signal.SIGKILL)  # ... and the replay server
+    proc.wait(30)
+
+    proc = cdreamer("resume", str(run_dir), *SHORT, log=log)
+    assert proc.wait(240) == 0, output(log)
+    events = [s["event"] for s in records(run_dir, "status")]
+    assert events == ["started", "stopped", "resumed", "resumed", "finished"]
+    for task in TASKS:  # no evaluation point twice, none missing
+        assert [r["env_step"] for r in records(run_dir, "eval") if r["task"] == task] == \
+            [0, STEPS, 2 * STEPS, 3 * STEPS]
+    # The learner resumes too: after the clean stop exactly where it was; after the crash
+    # from its last checkpoint (every 10 updates), so a few updates are redone.
+    segments, current = [], []
+    for r in records(run_dir):
+        if r["kind"] == "status" and r["event"] == "resumed":
+            segments.append(current)
+            current = []
+        elif r["kind"] == "train":
+            current.append(r["updates"])
+    segments.append(current)
+    assert all(seg == sorted(seg) and seg for seg in segments)
+    assert segments[1][0] > segments[0][-1]
+    assert segments[1][-1] - 10 <= segments[2][0] - 3
+
+    # The run's count is exactly the env steps stored (capacity evicted nothing).
+    final = records(run_dir, "status")[-1]["env_step"]
+    server = start_server(data_dir=run_dir / "replay", capacity=100_000)
+    with server.client() as client:
+        info = client.info()
+    assert info["num_steps"] - info["num_episodes"] == final
+    assert info["steps_received"] - info["episodes_received"] == final
+
+
+def test_bad_config_and_unreachable_replay_server_are_one_clear_message(tmp_path):
+    for args, message in [
+        (["--set", "run.actors=0"], "run.actors: invalid value 0"),
+        (["--set", "run.tasks=[MiniGrid-Nope-v0]"], "run.tasks: 'MiniGrid-Nope-v0' cannot be made"),
+        (["--set", "replay.sampling=uncertainty"], "replay.sampling: uncertainty needs"),
+        (["--replay-address", "127.0.0.1:9"], "replay server at 127.0.0.1:9 unreachable"),
+    ]:
+        result = subprocess.run([sys.executable, "-m", "cdreamer", "train", "--run-dir",
+                                 str(tmp_path / "run"), *args], capture_output=True, text=True,
+                                timeout=120)
+        assert result.returncode != 0 and message in result.stderr, result.stderr
+        assert "Traceback" not in result.stderr
+        assert not (tmp_path / "run" / "metrics.jsonl").exists()  # nothing was started
