@@ -7,7 +7,7 @@ Record kinds and their keys:
     eval    {kind, env_step, task, task_index, episodes, success, return}
     replay  {kind, env_step, steps_by_task}                the buffer's composition at each eval
     actors  {kind, env_step, version, task, pid}            each worker's latest, at each eval
-    train   {kind, env_step, updates, ...learner metrics}
+    train   {kind, env_step, time, updates, ...learner metrics}  (time: Unix seconds)
     phase   {kind, env_step, task, phase}                   a task boundary was crossed
     status  {kind, env_step, event, ...}                    started / resumed / stopped / finished
 """

@@ -20,6 +20,7 @@
 import json
 import logging
 import subprocess
+import time
 from pathlib import Path
 
 import ray
@@ -243,7 +244,8 @@ class Run:
             status = ray.get(self.polls["status"])
             metrics = status["last_metrics"]
             if metrics and metrics["updates"] != self.status.get("last_metrics", {}).get("updates"):
-                self.log.write({**metrics, "kind": "train", "env_step": self.env_steps})
+                self.log.write({**metrics, "kind": "train", "env_step": self.env_steps,
+                                "time": time.time()})
             self.status = status
             self.polls["status"] = self.learner.status.remote()
 
