@@ -3,11 +3,12 @@ bare environment in the same run, and how fast the whole system runs on this mac
 
 - bare: the raw Gymnasium env (the observation our wrapper reads, before conversion), random
   actions, one env, one thread.
-- actor: an EnvWorker (4 envs, one batched tiny-model policy call per step, weights loaded,
-  every finished episode inserted into a real replay server process) counting env transitions
-  and resets. Target: actor >= 50 % of bare.
-- system: `cdreamer train --preset minigrid3-cpu` with 2 actors on 2 CPUs for a fixed time;
-  env steps/s and updates/s over the steady part (first to last learner record).
+- actor: an EnvWorker (4 and 16 envs, one batched tiny-model policy call per step, weights
+  loaded, every finished episode inserted into a real replay server process) counting env
+  transitions and resets. Target: actor >= 50 % of bare.
+- system: `cdreamer train --preset minigrid3-cpu` with 2 actors on 2 CPUs for a fixed time, at
+  the preset's train ratio and at a tenth of it (short prefill and lead, so the steady state
+  starts soon); env steps/s and updates/s from the first to the last learner record.
 
 Bare and actor alternate `--reps` times; the table shows medians and the median of the
 per-rep ratios (this machine is shared and noisy).
@@ -41,7 +42,7 @@ SUITES = {
     "minihack pixel_crop": ("MiniHack-Room-Random-15x15-v0", "pixels"),
 }
 TARGET = 0.5
-ENVS = 4
+ENVS = (4, 16)
 
 
 def bare_rate(task: str, obs_mode: str, seconds: float) -> float:
@@ -63,14 +64,25 @@ def actor_rate(worker: EnvWorker, seconds: float) -> float:
     steps, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         worker.run(10)
-        steps += 10 * ENVS
+        steps += 10 * len(worker.envs)
     return steps / (time.perf_counter() - start)
 
 
-def suite(name: str, address: str, reps: int, seconds: float) -> dict:
+def suite(name: str, envs: int, reps: int, seconds: float) -> dict:
+    """One suite against its own replay server (one signature per server)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        server = launch(Path(tmp), "--capacity-steps", "2000000", "--no-fsync")
+        try:
+            return _suite(name, envs, wait_listening(server), reps, seconds)
+        finally:
+            server.terminate()
+            server.wait(60)
+
+
+def _suite(name: str, envs: int, address: str, reps: int, seconds: float) -> dict:
     task, obs_mode = SUITES[name]
     config = load(["minigrid3-cpu"])
-    worker = EnvWorker(task, config.to_dict(), address, num_envs=ENVS, obs_mode=obs_mode)
+    worker = EnvWorker(task, config.to_dict(), address, num_envs=envs, obs_mode=obs_mode)
     shape, dtype = worker.envs[0].obs_space
     agent = Agent(shape, dtype, worker.action_dim, config)
     worker.set_weights(1, agent.policy().state_dict())  # acting with the policy, not at random
@@ -81,49 +93,46 @@ def suite(name: str, address: str, reps: int, seconds: float) -> dict:
         actor.append(actor_rate(worker, seconds))
     worker.close()
     ratio = statistics.median(a / b for a, b in zip(actor, bare, strict=True))
-    return {"suite": name, "task": task, "obs_mode": obs_mode, "bare_steps_per_s": bare,
+    return {"suite": name, "envs": envs, "task": task, "obs_mode": obs_mode, "bare_steps_per_s": bare,
             "actor_steps_per_s": actor, "bare_median": statistics.median(bare),
             "actor_median": statistics.median(actor), "ratio": ratio,
             "verdict": "PASS" if ratio >= TARGET else "MISS"}
 
 
-def system(seconds: float) -> dict:
-    """A real `cdreamer train` for `seconds`, then SIGTERM; rates from its records."""
+def system(seconds: float, train_ratio: float) -> dict:
+    """A real `cdreamer train` for `seconds`, then SIGINT; rates from its records."""
+    settings = [f"train_ratio={train_ratio}", "replay.prefill=500", "run.max_lead=100"]
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp) / "run"
         proc = subprocess.Popen([sys.executable, "-m", "cdreamer", "train", "--preset",
                                  "minigrid3-cpu", "--run-dir", str(run_dir), "--num-cpus", "2",
-                                 "--no-progress", "--actors", "2"],
+                                 "--no-progress", "--actors", "2", "--set", *settings],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         time.sleep(seconds)
         proc.send_signal(signal.SIGINT)
         proc.wait(300)
         records = [json.loads(line) for line in open(run_dir / "metrics.jsonl")]
-        config = load(["minigrid3-cpu"])
     train = [r for r in records if r["kind"] == "train"]
     first, last = train[0], train[-1]
     window_s = last["time"] - first["time"]
-    span_updates = last["updates"] - first["updates"]
-    span_steps = last["env_step"] - first["env_step"]
-    return {"seconds": seconds, "actors": 2, "train_ratio": config.train_ratio,
+    return {"seconds": seconds, "actors": 2, "settings": settings, "train_ratio": train_ratio,
             "updates": last["updates"], "env_steps": last["env_step"],
-            "updates_per_s": span_updates / window_s, "env_steps_per_s": span_steps / window_s,
-            "replayed_per_env_step": last["train_ratio"]}
+            "updates_per_s": (last["updates"] - first["updates"]) / window_s,
+            "env_steps_per_s": (last["env_step"] - first["env_step"]) / window_s}
 
 
 def render(result: dict) -> str:
-    lines = [f"\nactor worker ({ENVS} envs, tiny-model policy, replay inserts) vs bare env, "
-             f"1 thread each, median of {result['reps']}",
-             f"{'suite':<22}{'bare steps/s':>14}{'actor steps/s':>15}{'ratio':>8}  target {TARGET}",
-             "-" * 70]
+    lines = [f"\nactor worker (tiny-model policy, replay inserts) vs bare env, 1 thread each, "
+             f"median of {result['reps']}",
+             f"{'suite':<22}{'envs':>5}{'bare steps/s':>14}{'actor steps/s':>15}{'ratio':>8}"
+             f"  target {TARGET}", "-" * 76]
     for r in result["suites"]:
-        lines.append(f"{r['suite']:<22}{r['bare_median']:>14.0f}{r['actor_median']:>15.0f}"
-                     f"{r['ratio']:>8.2f}  {r['verdict']}")
-    s = result["system"]
-    lines += [f"\nsystem: cdreamer train minigrid3-cpu, {s['actors']} actors, 2 CPUs, "
-              f"{s['seconds']:.0f} s", f"  env steps/s {s['env_steps_per_s']:.1f}, updates/s "
-              f"{s['updates_per_s']:.2f}, replayed steps per env step {s['replayed_per_env_step']:.1f} "
-              f"(train_ratio {s['train_ratio']})"]
+        lines.append(f"{r['suite']:<22}{r['envs']:>5}{r['bare_median']:>14.0f}"
+                     f"{r['actor_median']:>15.0f}{r['ratio']:>8.2f}  {r['verdict']}")
+    lines.append("\nsystem: cdreamer train minigrid3-cpu, 2 actors, 2 CPUs")
+    for s in result["system"]:
+        lines.append(f"  train_ratio {s['train_ratio']:>5}: env steps/s {s['env_steps_per_s']:6.1f}, "
+                     f"updates/s {s['updates_per_s']:.2f} ({s['seconds']:.0f} s)")
     return "\n".join(lines)
 
 
@@ -132,21 +141,15 @@ def main(argv: list[str] | None = None) -> None:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--seconds", type=float, default=3.0, help="per measurement")
-    p.add_argument("--system-seconds", type=float, default=150.0)
+    p.add_argument("--system-seconds", type=float, default=120.0, help="per system run")
     p.add_argument("--out", type=Path, default=ROOT / "docs/bench/actors.json")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    with tempfile.TemporaryDirectory() as tmp:
-        server = launch(Path(tmp), "--capacity-steps", "2000000", "--no-fsync")
-        try:
-            address = wait_listening(server)
-            suites = [suite(name, address, args.reps, args.seconds) for name in SUITES]
-        finally:
-            server.terminate()
-            server.wait(60)
+    suites = [suite(name, envs, args.reps, args.seconds) for name in SUITES for envs in ENVS]
     result = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
               "python": platform.python_version(), "torch": torch.__version__,
-              "reps": args.reps, "suites": suites, "system": system(args.system_seconds)}
+              "reps": args.reps, "suites": suites,
+              "system": [system(args.system_seconds, ratio) for ratio in (80.0, 8.0)]}
     print(render(result))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")

@@ -51,8 +51,18 @@ class EnvWorker:
         return self.version
 
     def set_task(self, task: str) -> None:
-        """Moves every environment to `task` at its next episode start."""
+        """Moves every environment to `task` at its next episode start; one that has not
+        stepped yet in its episode (a fresh or restarted worker) moves now."""
         self.task = task
+        for i, env_task in enumerate(self.env_tasks):
+            if env_task != task and not self.episodes[i]:
+                self._switch(i)
+
+    def _switch(self, i: int) -> None:
+        self.envs[i].close()
+        self.env_tasks[i] = self.task
+        self.envs[i] = self._make_env(self.task, i)
+        self.steps[i] = self.envs[i].reset(seed=int(self.rng.integers(2**31)))
 
     def run(self, steps: int) -> dict:
         """Steps every environment `steps` times. Returns what this call finished: env steps of
@@ -89,12 +99,11 @@ class EnvWorker:
             score = self.policy.score(*(torch.as_tensor(episode[k])
                                         for k in ("obs", "action", "is_first")))
         self.replay.insert([episode], metadata={"task": self.env_tasks[i]}, scores=[score])
-        if self.env_tasks[i] != self.task:
-            self.envs[i].close()
-            self.env_tasks[i] = self.task
-            self.envs[i] = self._make_env(self.task, i)
         self.episodes[i] = defaultdict(list)
-        self.steps[i] = self.envs[i].reset(seed=int(self.rng.integers(2**31)))
+        if self.env_tasks[i] != self.task:
+            self._switch(i)
+        else:
+            self.steps[i] = self.envs[i].reset(seed=int(self.rng.integers(2**31)))
         return float(episode["reward"].sum())
 
     def close(self) -> None:

@@ -131,7 +131,9 @@ class Run:
                 time_limit=run.time_limit, action_dim=self.action_dim, seed=cfg.seed * 100 + i,
                 token=token, score_episodes=cfg.replay.sampling == "uncertainty")
             for i in range(run.actors)]
-        here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
+        # On this node (checkpoints go to the run dir), or in the sweep trial's placement group.
+        here = None if ray.util.get_current_placement_group() else NodeAffinitySchedulingStrategy(
+            ray.get_runtime_context().get_node_id(), soft=False)
         self.learner = RemoteLearner.options(
             num_cpus=run.learner_cpus, num_gpus=run.learner_gpus, scheduling_strategy=here).remote(
                 config, str(self.dir), address, token=token, connect_timeout=600.0,
@@ -295,23 +297,25 @@ class Run:
         i = self.runs.pop(ref)
         try:
             self.worker_state[i] = ray.get(ref)
-        except ray.exceptions.RayActorError as e:  # Ray restarts it; calls fail until it is back
+        except ray.exceptions.RayActorError as e:  # Ray restarts it
             if i not in self.restarting:
                 self.restarting.add(i)
                 log.warning("worker %d died (%s); Ray restarts it", i, _cause(e))
                 self.log.write({"kind": "status", "env_step": self.env_steps,
                                 "event": "worker_died", "worker": i})
+            # Queued before its next run call: the restarted actor starts on the current task
+            # with the current weights (both calls are idempotent).
+            if self.weights is not None:
+                self.workers[i].set_weights.remote(self.version, self.weights)
+            self.workers[i].set_task.remote(self.schedule.phases[self.phase][0])
             return
         except ray.exceptions.RayTaskError as e:
             raise RunError(f"worker {i} failed: {_cause(e)}") from None
-        if i in self.restarting:  # back: the restarted actor needs the weights and the task
+        if i in self.restarting:
             self.restarting.discard(i)
             self.log.write({"kind": "status", "env_step": self.env_steps,
                             "event": "worker_restarted", "worker": i,
                             "pid": self.worker_state[i]["pid"]})
-            if self.weights is not None:
-                self.workers[i].set_weights.remote(self.version, self.weights)
-            self.workers[i].set_task.remote(self.schedule.phases[self.phase][0])
 
     def _postfix(self) -> str:
         task = self.schedule.phases[self.phase][0].removeprefix("MiniGrid-").removeprefix("MiniHack-")

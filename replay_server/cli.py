@@ -52,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="largest gRPC message either way")
     p.add_argument("--workers", type=int, default=16, help="gRPC handler threads")
     p.add_argument("--grace", type=float, default=10.0, help="seconds to drain on SIGTERM")
+    p.add_argument("--stop-with-parent", action="store_true",
+                   help="stop (draining as on SIGTERM) when the process that started it exits")
     p.add_argument("--status-interval", type=float, default=60.0, help="seconds between status lines")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
@@ -95,6 +97,8 @@ def main(argv: list[str] | None = None) -> None:
             seed=args.seed))
     except (ValueError, OSError) as e:
         parser.error(_flag(str(e)))
+    if args.stop_with_parent:
+        threading.Thread(target=_watch_parent, args=(os.getppid(), stop), daemon=True).start()
     print(f"replay server listening on {args.host}:{server.port}", flush=True)
     log.info("admission %s, sampling %s, capacity %d steps, data dir %s", args.admission,
              args.sampling, args.capacity_steps, args.data_dir)
@@ -102,6 +106,13 @@ def main(argv: list[str] | None = None) -> None:
     log.info("shutting down: draining for up to %.0f s", args.grace)
     server.stop(args.grace)
     log.info("stopped cleanly")
+
+
+def _watch_parent(parent: int, stop: threading.Event) -> None:
+    while not stop.wait(1.0):
+        if os.getppid() != parent:  # re-parented: the owner is gone
+            log.warning("the process that started this server (pid %d) exited", parent)
+            stop.set()
 
 
 def _report_until(stop: threading.Event, buffer: ReplayBuffer, interval: float) -> None:

@@ -18,9 +18,11 @@ LISTENING = re.compile(r"listening on (\S+):(\d+)")
 def launch(data_dir: Path, *flags: str, env: dict | None = None, stderr=subprocess.PIPE,
            new_session: bool = False) -> subprocess.Popen:
     """`python -m replay_server --port 0 --data-dir DATA_DIR FLAGS...` (port 0: a free one).
-    `new_session`: a terminal's Ctrl-C does not reach it; its owner stops it (SIGTERM)."""
+    `new_session`: a terminal's Ctrl-C does not reach it; its owner stops it (SIGTERM), and it
+    stops by itself when its owner dies (`--stop-with-parent`), so it never outlives the owner
+    holding the data dir's lock."""
     command = [sys.executable, "-m", "replay_server", "--port", "0", "--data-dir", str(data_dir),
-               *flags]
+               *(["--stop-with-parent"] if new_session else []), *flags]
     return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=stderr, text=True,
                             env={**os.environ, **(env or {})}, start_new_session=new_session)
 

@@ -45,3 +45,16 @@ def test_workers_insert_labelled_episodes_and_take_newer_weights(ray_local, star
     actions = batch["action"][batch["valid"] & ~batch["is_first"]]
     assert np.all(actions.sum(-1) == 1)  # one-hot actions after the first step
     ray.kill(worker)
+
+
+def test_a_fresh_worker_moves_to_a_new_task_at_once(ray_local, start_server):
+    # What a restarted worker gets first: Ray rebuilds it with its original task argument.
+    server = start_server(capacity=100_000)
+    config = load(["dreamerv2", "tiny"])
+    worker = RemoteEnvWorker.remote(DOORKEY, config.to_dict(), server.address, num_envs=2,
+                                    obs_mode="symbolic", time_limit=20, seed=1)
+    ray.get(worker.set_task.remote(CROSSING))
+    assert ray.get(worker.run.remote(45))["episodes"] == 4
+    with server.client() as client:
+        assert client.info(group_by="task")["episodes_by_group"] == {CROSSING: 4}
+    ray.kill(worker)

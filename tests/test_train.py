@@ -126,9 +126,13 @@ def test_stop_kill_and_resume_count_every_env_step_once(tmp_path, log, start_ser
     wait_for(run_dir, evaluated(2 * STEPS), proc)
     resumed = [s for s in records(run_dir, "status") if s["event"] == "resumed"]
     assert resumed[0]["env_step"] == stopped["env_step"]  # counting goes on from the stop
-    os.killpg(proc.pid, signal.SIGKILL)  # a crash: the driver and everything in its group ...
-    os.kill(resumed[0]["replay_pid"], signal.SIGKILL)  # ... and the replay server
+    os.killpg(proc.pid, signal.SIGKILL)  # a crash: the driver and everything in its group
     proc.wait(30)
+    server_pid = resumed[0]["replay_pid"]
+    end = time.monotonic() + 30
+    while alive(server_pid) and time.monotonic() < end:  # it stops with its owner ...
+        time.sleep(0.2)
+    assert not alive(server_pid)  # ... so the data dir's lock is free for the resume
 
     proc = cdreamer("resume", str(run_dir), *SHORT, log=log)
     assert proc.wait(240) == 0, output(log)

@@ -1,0 +1,172 @@
+"""Continual-RL metrics against hand-computed values on synthetic logs, and the report."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from cdreamer.aggregate import curve_band, summarize
+from cdreamer.metrics import IncompleteRun, curves_from_records, run_metrics, value_at
+from cdreamer.report import build, main
+
+A, B = "TaskA", "TaskB"
+
+
+def log(curves: dict[str, list[float]], steps=(100, 100), method="m", seed=0, every=50,
+        replay=True) -> list[dict]:
+    """Records of a run over tasks A then B (or one task), evaluated every `every` steps."""
+    tasks = list(curves)
+    records = [{"kind": "run", "method": method, "seed": seed, "tasks": tasks,
+                "steps_per_task": list(steps[:len(tasks)])}]
+    for task_index, (task, values) in enumerate(curves.items()):
+        for i, value in enumerate(values):
+            if value is not None:
+                records.append({"kind": "eval", "env_step": i * every, "task": task,
+                                "task_index": task_index, "episodes": 10, "success": value,
+                                "return": value / 2})
+    if replay:
+        for i in range(len(next(iter(curves.values())))):
+            records.append({"kind": "replay", "env_step": i * every,
+                            "steps_by_task": {A: 50 * min(i, 2), B: 50 * max(i - 2, 0)}})
+    return records
+
+
+RUN = {A: [0.0, 0.5, 1.0, 0.6, 0.4], B: [0.0, 0.0, 0.2, 0.6, 0.8]}
+REFS = {A: [[0.0, 0.2, 0.4]], B: [[0.0, 0.5, 1.0]]}
+
+
+def refs(values=REFS):
+    return {task: [curves_from_records(log({task: v}, steps=(100,))) for v in runs]
+            for task, runs in values.items()}
+
+
+def test_metrics_match_hand_computed_values():
+    m = run_metrics(curves_from_records(log(RUN)), refs())
+    assert m["average_performance"] == pytest.approx((0.4 + 0.8) / 2)
+    assert m["forgetting"] == pytest.approx(((1.0 - 0.4) + 0.0) / 2)  # the last task's is 0
+    auc_a, auc_b = 0.5, (0.2 + 0.6 + 0.8) / 3
+    assert m["forward_transfer_per_task"][A]["auc"] == pytest.approx(auc_a)
+    assert m["forward_transfer_per_task"][B]["auc_ref"] == pytest.approx(0.5)
+    assert m["forward_transfer_paper"] == pytest.approx(
+        ((auc_a - 0.2) / (1 - auc_a) + (auc_b - 0.5) / (1 - auc_b)) / 2)
+    assert m["forward_transfer_continual_world"] == pytest.approx(
+        ((auc_a - 0.2) / (1 - 0.2) + (auc_b - 0.5) / (1 - 0.5)) / 2)
+
+
+def test_return_performance_and_reference_seeds_are_averaged():
+    m = run_metrics(curves_from_records(log(RUN), "return"), refs())
+    assert m["average_performance"] == pytest.approx((0.2 + 0.4) / 2)
+    two_seeds = refs({A: [[0.0, 0.2, 0.4], [0.0, 0.4, 0.8]], B: REFS[B]})
+    m = run_metrics(curves_from_records(log(RUN)), two_seeds)
+    assert m["forward_transfer_per_task"][A]["auc_ref"] == pytest.approx((0.2 + 0.4) / 2)
+
+
+def test_a_task_never_learned_has_zero_forgetting_and_auc():
+    m = run_metrics(curves_from_records(log({A: [0.0] * 5, B: [0.0] * 5})), refs())
+    assert m["average_performance"] == 0 and m["forgetting"] == 0
+    assert m["forward_transfer_per_task"][A]["auc"] == 0
+
+
+def test_auc_of_one_leaves_the_paper_term_undefined_but_not_continual_worlds():
+    m = run_metrics(curves_from_records(log({A: [1.0, 1.0, 1.0, 1.0, 1.0], B: RUN[B]})), refs())
+    assert m["forward_transfer_paper_undefined"] == [A]
+    assert m["forward_transfer_paper"] == pytest.approx(m["forward_transfer_per_task"][B]["ft_paper"])
+    assert m["forward_transfer_continual_world_undefined"] == []
+    assert m["forward_transfer_per_task"][A]["ft_continual_world"] == pytest.approx((1 - 0.2) / 0.8)
+
+
+def test_improving_after_its_phase_is_negative_forgetting():
+    m = run_metrics(curves_from_records(log({A: [0.0, 0.1, 0.2, 0.5, 0.9], B: RUN[B]})))
+    assert m["per_task"][A]["forgetting"] == pytest.approx(0.2 - 0.9)
+    assert m["forgetting"] == pytest.approx((0.2 - 0.9) / 2)
+
+
+def test_missing_evaluations_use_the_latest_before_and_a_missing_end_is_incomplete():
+    run = curves_from_records(log({A: [0.0, 0.5, None, 0.6, 0.4], B: RUN[B]}))
+    assert value_at(run.curves[A], 100) == 0.5  # no eval at 100: the one at 50
+    assert math.isnan(value_at(curves_from_records(log({A: [None, 0.5, 1, 1, 1], B: RUN[B]})).curves[A], 0))
+    assert run_metrics(run)["per_task"][A]["forgetting"] == pytest.approx(0.5 - 0.4)
+    with pytest.raises(IncompleteRun, match="no evaluation at the final step 200"):
+        run_metrics(curves_from_records(log({A: RUN[A][:4], B: RUN[B][:4]})))
+    with pytest.raises(IncompleteRun, match="no single-task reference run for \\['TaskB'\\]"):
+        run_metrics(curves_from_records(log(RUN)), {A: refs()[A]})
+    with pytest.raises(IncompleteRun, match="no run record"):
+        curves_from_records([{"kind": "eval"}])
+
+
+def test_runs_of_unequal_length_thin_the_curve_band_out():
+    long = curves_from_records(log(RUN)).curves[A]
+    short = curves_from_records(log({A: [0.0, 0.3, 0.6]}, steps=(100,))).curves[A]
+    band = curve_band([long, short])
+    assert list(band["steps"]) == [0, 50, 100, 150, 200] and list(band["n"]) == [2, 2, 2, 1, 1]
+    assert band["median"][1] == pytest.approx(0.4) and band["median"][3] == pytest.approx(0.6)
+    assert band["q25"][1] == pytest.approx(0.35) and band["q75"][1] == pytest.approx(0.45)
+
+
+def test_summary_iqm_ci_and_mean_std():
+    values = [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 10.0]
+    s = summarize(values, reps=1000, seed=0)
+    assert s["iqm"] == pytest.approx(np.mean([0.2, 0.3, 0.4, 0.5]))  # the middle half
+    assert s["mean"] == pytest.approx(np.mean(values)) and s["std"] == pytest.approx(np.std(values, ddof=1))
+    assert s["ci"][0] <= s["iqm"] <= s["ci"][1] and s["ci"][1] - s["ci"][0] > 0.05
+    assert summarize(values, reps=1000, seed=0) == s  # seeded ...
+    assert summarize(values, reps=1000, seed=1)["ci"] != s["ci"]  # ... by this seed
+    assert summarize([math.nan, 0.5])["n"] == 1 and summarize([math.nan])["n"] == 0
+
+
+def write_run(path, records):
+    path.mkdir(parents=True)
+    with open(path / "metrics.jsonl", "w") as f:
+        for r in records:
+            f.write(json.dumps(r) + "\n")
+    return path
+
+
+def test_report_renders_every_section_and_skips_bad_run_dirs(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    runs = []
+    for method, level in (("fifo", 0.3), ("reservoir", 0.7)):
+        for seed in range(3):
+            curves = {t: list(np.clip(np.array(v) * level + rng.normal(0, 0.05, 5), 0, 1))
+                      for t, v in RUN.items()}
+            runs.append(write_run(tmp_path / f"{method}-{seed}", log(curves, method=method, seed=seed)))
+    ref_dirs = [write_run(tmp_path / f"ref-{t}", log({t: v[0]}, steps=(100,), method="single-task"))
+                for t, v in REFS.items()]
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "metrics.jsonl").write_text('{"kind": "eval"}\n')
+    incomplete = write_run(tmp_path / "incomplete", log({A: RUN[A][:3], B: RUN[B][:3]}))
+    missing = tmp_path / "missing"
+    out = tmp_path / "report"
+    main([*map(str, runs + [broken, incomplete, missing]), "--refs", *map(str, ref_dirs),
+          "--out", str(out), "--reps", "200"])
+
+    report = json.loads((out / "metrics.json").read_text())
+    assert set(report["methods"]) == {"fifo", "reservoir"}
+    assert {s["run_dir"] for s in report["skipped"]} == {str(broken), str(incomplete), str(missing)}
+    md = (out / "report.md").read_text()
+    for section in ("## fifo (3 runs)", "## reservoir (3 runs)", "## All methods", "## Skipped",
+                    "forward transfer (paper)", "forward transfer (CW)", str(incomplete)):
+        assert section in md, section
+    for method in ("fifo", "reservoir"):
+        s = report["methods"][method]["summary"]["average_performance"]
+        assert f"{s['mean']:.2f} ± {s['std']:.2f}" in md
+        assert f"{s['iqm']:.2f} [{s['ci'][0]:.2f}, {s['ci'][1]:.2f}]" in md
+        finals = [r["average_performance"] for r in report["methods"][method]["runs"]]
+        assert s["mean"] == pytest.approx(np.mean(finals))
+    fifo = report["methods"]["fifo"]["summary"]["average_performance"]["mean"]
+    assert fifo < report["methods"]["reservoir"]["summary"]["average_performance"]["mean"]
+    pngs = sorted(p.name for p in out.glob("*.png"))
+    assert pngs == ["average.png", "curves_0.png", "curves_1.png", "metrics.png", "replay_0.png",
+                    "replay_1.png"]
+    assert all(f"({name})" in md for name in pngs)
+    assert all((out / name).stat().st_size > 5000 for name in pngs)
+    assert "<table>" in (out / "report.html").read_text()
+    assert "skipped" in capsys.readouterr().err
+
+
+def test_report_without_refs_has_no_forward_transfer(tmp_path):
+    run = write_run(tmp_path / "a", log(RUN))
+    report, groups = build([run])
+    assert set(report["methods"]["m"]["summary"]) == {"average_performance", "forgetting"}

@@ -1,0 +1,72 @@
+"""`cdreamer sweep` on a local Ray cluster started here (`ray start --head`, 2 CPUs)."""
+
+import json
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from cdreamer.sweep import parse_seeds, variant_overrides
+
+RAY = str(Path(sys.executable).with_name("ray"))
+TRIAL = ["run.tasks=[MiniGrid-Empty-5x5-v0]", "run.steps_per_task=[300]", "run.actors=1",
+         "run.learner_cpus=0.5", "run.actor_cpus=0.5", "run.time_limit=30", "run.chunk_steps=10",
+         "run.max_lead=100", "replay.prefill=100", "eval.every=300", "eval.episodes=2",
+         "train_ratio=2", "learner.publish_every=2", "learner.log_every=2"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def cluster():
+    port = free_port()
+    subprocess.run([RAY, "start", "--head", f"--port={port}", "--num-cpus=2",
+                    "--include-dashboard=false", "--disable-usage-stats"],
+                   check=True, capture_output=True, timeout=120)
+    yield f"127.0.0.1:{port}"
+    subprocess.run([RAY, "stop"], capture_output=True, timeout=120)
+
+
+def sweep(directory, address, *extra):
+    return subprocess.run([sys.executable, "-m", "cdreamer", "sweep", "--preset", "minigrid3-cpu",
+                           "--variants", "fifo", "--ray-address", address, "--dir", str(directory),
+                           "--no-progress", *extra], capture_output=True, text=True, timeout=600)
+
+
+def test_two_trials_complete_a_rerun_skips_them_and_a_failing_trial_is_retried_once(
+        cluster, tmp_path):
+    result = sweep(tmp_path / "s", cluster, "--seeds", "0-1", "--set", *TRIAL)
+    assert result.returncode == 0, result.stderr
+    assert "2 of 2 trials done (0 skipped" in result.stderr
+    for seed in (0, 1):
+        records = [json.loads(line) for line in open(tmp_path / "s" / "fifo" / f"seed{seed}" / "metrics.jsonl")]
+        assert records[0]["seed"] == seed and records[0]["method"] == "fifo"
+        assert records[-1]["event"] == "finished"
+    report = json.loads((tmp_path / "s" / "report" / "metrics.json").read_text())
+    assert len(report["methods"]["fifo"]["runs"]) == 2
+
+    again = sweep(tmp_path / "s", cluster, "--seeds", "0-1", "--set", *TRIAL)
+    assert again.returncode == 0 and "2 of 2 trials done (2 skipped as finished)" in again.stderr
+
+    # Grid values 0..1 cannot embed Minigrid's object ids: the learner fails at its first update.
+    failing = sweep(tmp_path / "f", cluster, "--seeds", "0", "--set", *TRIAL, "model.grid_values=2")
+    assert failing.returncode != 0
+    assert "retrying it once" in failing.stderr and "failed trials:" in failing.stderr
+    assert "IndexError" in failing.stderr or "index out of range" in failing.stderr
+
+
+def test_seeds_and_variants_are_checked():
+    assert parse_seeds("0-2,7") == [0, 1, 2, 7]
+    for bad in ("", "a-b", "1,1"):
+        with pytest.raises(ValueError, match="--seeds"):
+            parse_seeds(bad)
+    assert variant_overrides("p2e+reservoir+recent") == (
+        ["p2e"], ["method=p2e+reservoir+recent", "replay.admission=reservoir", "replay.sampling=recent"])
+    with pytest.raises(ValueError, match="'lifo' in 'lifo' is not an admission"):
+        variant_overrides("lifo")
