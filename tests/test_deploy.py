@@ -179,7 +179,7 @@ def test_systemd_accepts_the_unit(tmp_path):
     assert str(venv_cdreamer) in unit
     (tmp_path / "cdreamer-replay.service").write_text(unit)
     done = subprocess.run(["systemd-analyze", "verify", str(tmp_path / "cdreamer-replay.service")],
-                          capture_output=True, text=True, timeout=60)
+                          check=False, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0 and not done.stderr.strip(), done.stderr
 
 
@@ -210,7 +210,7 @@ def test_dockerfile_runs_the_replay_server():
 
 
 def pip_installs() -> list[list[str]]:
-    """The positional arguments of each `pip install` in the Dockerfile's RUNs, flags kept."""
+    """The arguments of each `pip install` in the Dockerfile's RUNs."""
     out = []
     for run in instruction("RUN"):
         for command in run.split("&&"):
@@ -319,7 +319,7 @@ def test_local_cluster_script_is_executable_bash():
 
 
 STAND_IN = """#!/usr/bin/env bash
-echo "$(basename "$0") $*" >> "$CALLS"
+echo "LABEL$(basename "$0") $*" >> "$CALLS"
 if [[ "$(basename "$0") $1" == "ray start" ]]; then  # as Ray does: record the head's address
   mkdir -p "$RAY_TMPDIR/ray" && printf 10.0.0.7:%s "$4" > "$RAY_TMPDIR/ray/ray_current_cluster"
 fi
@@ -329,22 +329,26 @@ fi
 @pytest.fixture
 def cluster_script(tmp_path):
     """run(*args, env=...) runs a copy of the script in a repo whose .venv/bin has stand-ins for
-    ray and cdreamer that log their arguments (`ray start` also records the address)."""
+    ray and cdreamer that log their arguments (`ray start` also records the address). PATH
+    starts with stand-ins too (logged as "PATH ..."): no real `ray stop` can run here."""
     repo = tmp_path / "repo"
     (repo / "deploy").mkdir(parents=True)
     shutil.copy2(SCRIPT, repo / "deploy" / SCRIPT.name)
-    (repo / ".venv" / "bin").mkdir(parents=True)
-    for name in ("ray", "cdreamer"):
-        (repo / ".venv" / "bin" / name).write_text(STAND_IN)
-        (repo / ".venv" / "bin" / name).chmod(0o755)
+    for where, label in ((repo / ".venv" / "bin", ""), (tmp_path / "path", "PATH ")):
+        where.mkdir(parents=True)
+        for name in ("ray", "cdreamer"):
+            (where / name).write_text(STAND_IN.replace("LABEL", label))
+            (where / name).chmod(0o755)
     calls = tmp_path / "calls"
-    base = {k: v for k, v in os.environ.items() if not k.startswith(("RAY_", "CDREAMER_"))}
-    base.update(CALLS=str(calls), RAY_TMPDIR=str(tmp_path / "tmp"))
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("RAY_", "CDREAMER_"))}
+    env.update(CALLS=str(calls), RAY_TMPDIR=str(tmp_path / "tmp"),
+               PATH=f"{tmp_path / 'path'}:{os.environ['PATH']}")
 
-    def run(*args, env=None):
+    def run(*args, env_extra=None):
         calls.unlink(missing_ok=True)
-        done = subprocess.run(["bash", str(repo / "deploy" / SCRIPT.name), *args],
-                              capture_output=True, text=True, timeout=30, env={**base, **(env or {})})
+        done = subprocess.run(["bash", str(repo / "deploy" / SCRIPT.name), *args], check=False,
+                              capture_output=True, text=True, timeout=30, cwd=tmp_path,
+                              env={**env, **(env_extra or {})})
         done.calls = calls.read_text().splitlines() if calls.exists() else []
         return done
 
@@ -360,17 +364,17 @@ def test_local_cluster_start_sweep_stop(cluster_script):
 
     swept = cluster_script("sweep", "--preset", "minigrid3-cpu", "--seeds", "0-1")
     assert swept.returncode == 0, swept.stderr
-    assert swept.calls == ["cdreamer sweep --ray-address 10.0.0.7:6379 --preset minigrid3-cpu "
-                           "--seeds 0-1"]
-    elsewhere = cluster_script("sweep", "--seeds", "0", env={"RAY_ADDRESS": "10.9.9.9:6379"})
+    assert swept.calls == [
+        "cdreamer sweep --ray-address 10.0.0.7:6379 --preset minigrid3-cpu --seeds 0-1"]
+    elsewhere = cluster_script("sweep", "--seeds", "0", env_extra={"RAY_ADDRESS": "10.9.9.9:6379"})
     assert elsewhere.calls == ["cdreamer sweep --ray-address 10.9.9.9:6379 --seeds 0"]
 
     assert cluster_script("stop").calls == ["ray stop"]
-    every_cpu = cluster_script("start", env={"CDREAMER_RAY_PORT": "7000"})
+    every_cpu = cluster_script("start", env_extra={"CDREAMER_RAY_PORT": "7000"})
     assert every_cpu.calls == ["ray start --head --port 7000 --disable-usage-stats"]
 
 
-def test_local_cluster_refuses_bad_use(cluster_script, tmp_path):
+def test_local_cluster_refuses_bad_use(cluster_script):
     no_head = cluster_script("sweep", "--seeds", "0")
     assert no_head.returncode == 1 and no_head.calls == [] and "start" in no_head.stderr
     for args in [(), ("bogus",), ("start", "four"), ("start", "4", "5"), ("stop", "now")]:
@@ -378,7 +382,10 @@ def test_local_cluster_refuses_bad_use(cluster_script, tmp_path):
         assert done.returncode == 2 and done.calls == [], args
 
 
-def test_local_cluster_falls_back_to_path(cluster_script, tmp_path):
-    (cluster_script.repo / ".venv").rename(tmp_path / "bin-on-path")
-    path = f"{tmp_path / 'bin-on-path' / 'bin'}:{os.environ['PATH']}"
-    assert cluster_script("stop", env={"PATH": path}).calls == ["ray stop"]
+def test_local_cluster_falls_back_to_path(cluster_script):
+    shutil.rmtree(cluster_script.repo / ".venv")
+    assert cluster_script("stop").calls == ["PATH ray stop"]
+    assert cluster_script("start").calls == [
+        "PATH ray start --head --port 6379 --disable-usage-stats"]
+    assert cluster_script("sweep", "--seeds", "0").calls == [
+        "PATH cdreamer sweep --ray-address 10.0.0.7:6379 --seeds 0"]
