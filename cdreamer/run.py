@@ -186,10 +186,11 @@ class Run:
             return
         if hasattr(self, "learner"):
             self.learner.stop.remote()
-            try:
-                ray.get(self.learner_done, timeout=300)
+            try:  # a learner still starting (waiting for episodes) has nothing to save
+                ray.get(self.learner_done, timeout=300 if self.status else 5)
             except (ray.exceptions.RayError, TimeoutError) as e:
-                log.warning("learner did not stop cleanly: %s", _cause(e))
+                if self.status:
+                    log.warning("learner did not stop cleanly: %s", cause(e))
             for actor in [*self.workers, self.evaluator, self.learner]:
                 ray.kill(actor, no_restart=True)
         if self.replay is not None:
@@ -231,10 +232,10 @@ class Run:
         for ref in ready:
             if ref in self.runs:
                 self._finish_run(ref)
-        if self.learner_done in ready:
-            raise RunError(f"the learner stopped: {_cause_of(self.learner_done)}")
 
     def _poll_learner(self) -> None:
+        if _ready(self.learner_done):
+            raise RunError(f"the learner stopped: {_cause_of(self.learner_done)}")
         if _ready(self.polls["weights"]):
             version, weights = ray.get(self.polls["weights"])
             if version > self.version:
@@ -265,10 +266,14 @@ class Run:
         if self.pending_eval and _ready(self.pending_eval[1]):
             point, ref, groups = self.pending_eval
             self.pending_eval = None
+            try:
+                results = ray.get(ref)
+            except ray.exceptions.RayError as e:
+                raise RunError(f"the evaluator failed: {cause(e)}") from None
             self.log.write({"kind": "replay", "env_step": point, "steps_by_task": groups})
             self.log.write({"kind": "actors", "env_step": point, **{
                 key: [w.get(key) for w in self.worker_state] for key in ("version", "task", "pid")}})
-            for record in ray.get(ref):
+            for record in results:
                 self.log.write({"kind": "eval", "env_step": point, **record})
                 self.latest_success[record["task"]] = record["success"]
             if point >= total:
@@ -300,7 +305,7 @@ class Run:
         except ray.exceptions.RayActorError as e:  # Ray restarts it
             if i not in self.restarting:
                 self.restarting.add(i)
-                log.warning("worker %d died (%s); Ray restarts it", i, _cause(e))
+                log.warning("worker %d died (%s); Ray restarts it", i, cause(e))
                 self.log.write({"kind": "status", "env_step": self.env_steps,
                                 "event": "worker_died", "worker": i})
             # Queued before its next run call: the restarted actor starts on the current task
@@ -310,7 +315,7 @@ class Run:
             self.workers[i].set_task.remote(self.schedule.phases[self.phase][0])
             return
         except ray.exceptions.RayTaskError as e:
-            raise RunError(f"worker {i} failed: {_cause(e)}") from None
+            raise RunError(f"worker {i} failed: {cause(e)}") from None
         if i in self.restarting:
             self.restarting.discard(i)
             self.log.write({"kind": "status", "env_step": self.env_steps,
@@ -339,7 +344,7 @@ def _ready(ref) -> bool:
     return bool(ray.wait([ref], timeout=0)[0])
 
 
-def _cause(error: Exception) -> str:
+def cause(error: Exception) -> str:
     """The innermost message of a Ray error, without the remote traceback."""
     cause = getattr(error, "cause", None)
     if isinstance(cause, BaseException):
@@ -352,4 +357,4 @@ def _cause_of(ref) -> str:
         ray.get(ref)
         return "it returned early"
     except ray.exceptions.RayError as e:
-        return _cause(e)
+        return cause(e)

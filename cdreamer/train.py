@@ -19,7 +19,7 @@ from pathlib import Path
 import grpc
 import ray
 
-from cdreamer.run import Run, RunError
+from cdreamer.run import Run, RunError, cause
 from learner.config import load
 
 
@@ -112,4 +112,6 @@ def _drive(p: argparse.ArgumentParser, run: Run, args) -> None:
 def _message(error: Exception) -> str:
     if isinstance(error, grpc.RpcError):
         return f"replay server: {error.code().name}: {error.details()}"
+    if isinstance(error, ray.exceptions.RayError):
+        return cause(error)
     return str(error)
