@@ -8,6 +8,7 @@ Hitting the time limit (ours or the env's own) is truncation: is_last without is
 NLE (MiniHack) environments are not thread-safe: give every worker thread its own env.
 """
 
+import re
 from typing import Callable
 
 import gymnasium as gym
@@ -41,6 +42,20 @@ def _resize(image: np.ndarray) -> np.ndarray:
     return np.asarray(resized, dtype=np.uint8)
 
 
+def _custom_minigrid(task: str):
+    """Layouts minigrid registers no id for: DoorKey-9x9 and crossings of size 5 and 7
+    (`MiniGrid-SimpleCrossingS5N1`, `MiniGrid-LavaCrossingS7N1`, ...); None for any other id."""
+    from minigrid.core.world_object import Lava, Wall
+    from minigrid.envs import CrossingEnv, DoorKeyEnv
+
+    if task == DOORKEY_9X9:
+        return DoorKeyEnv(size=9)
+    if match := re.fullmatch(r"MiniGrid-(Simple|Lava)CrossingS([57])N1", task):
+        return CrossingEnv(size=int(match[2]), num_crossings=1,
+                           obstacle_type=Lava if match[1] == "Lava" else Wall)
+    return None
+
+
 def _is_image(space: gym.Space) -> bool:
     return isinstance(space, gym.spaces.Box) and space.dtype == np.uint8 and len(space.shape) == 3
 
@@ -59,10 +74,9 @@ def _build(task: str, obs_mode: str) -> tuple[gym.Env, Callable[[object], np.nda
         return env, (lambda o: _resize(o[key])) if obs_mode == "pixels" else (lambda o: o[key]), key
     if task.startswith("MiniGrid-"):
         import minigrid  # noqa: F401  (registers the MiniGrid ids)
-        from minigrid.envs import DoorKeyEnv
         from minigrid.wrappers import RGBImgPartialObsWrapper
 
-        env = DoorKeyEnv(size=9) if task == DOORKEY_9X9 else gym.make(task)
+        env = _custom_minigrid(task) or gym.make(task)
         if obs_mode == "pixels":
             return RGBImgPartialObsWrapper(env, tile_size=8), lambda o: _resize(o["image"]), "image"
         return env, lambda o: o["image"], "image"

@@ -137,3 +137,16 @@ def test_bad_action():
     with pytest.raises(ValueError, match="action"):
         env.step(7)
     env.close()
+
+
+@pytest.mark.parametrize("task,size,obstacle", [("MiniGrid-SimpleCrossingS5N1", 5, "wall"),
+                                                 ("MiniGrid-LavaCrossingS7N1", 7, "lava")])
+def test_small_crossings_that_minigrid_does_not_register(task, size, obstacle):
+    env = make_env(task, "symbolic", time_limit=10, seed=0)
+    env.reset()
+    grid = env._env.unwrapped.grid
+    inner = [grid.get(x, y) for x in range(1, size - 1) for y in range(1, size - 1)]
+    assert env._env.unwrapped.width == size
+    assert any(cell is not None and cell.type == obstacle for cell in inner)  # the crossing
+    assert any(cell is not None and cell.type == "goal" for cell in inner)
+    env.close()
