@@ -41,7 +41,8 @@ from replay_server.process import launch, wait_listening
 from replay_server.sampling import SAMPLINGS
 
 log = logging.getLogger("cdreamer")
-POLL_S = 0.1
+POLL_S = 0.1  # the loop's longest wait for a worker, the evaluator or the learner
+LEARNER_POLL_S = 0.5
 
 
 class RunError(RuntimeError):
@@ -119,8 +120,12 @@ class Run:
         address = self._start_replay(cluster=ray_address is not None)
         self.env_steps = self._env_steps()
         if not ray.is_initialized():
-            ray.init(address=ray_address, num_cpus=None if ray_address else num_cpus,
-                     include_dashboard=False, log_to_driver=False)
+            try:
+                ray.init(address=ray_address, num_cpus=None if ray_address else num_cpus,
+                         include_dashboard=False, log_to_driver=False)
+            except Exception as e:  # Ray raises plain Exception / ConnectionError here
+                raise RunError(f"Ray did not start{f' at {ray_address}' if ray_address else ''}: "
+                               f"{e}") from None
             self._ray_started = True
         config, token = cfg.to_dict(), self.settings["token"]
         self.phase = self.schedule.phase_at(self.env_steps)
@@ -147,7 +152,7 @@ class Run:
         self.version, self.weights, self.pending_eval = 0, None, None
         self.done = bool(evals) and max(evals) >= self.schedule.total_steps
         self.runs = {w.run.remote(run.chunk_steps): i for i, w in enumerate(self.workers)}
-        self.polls = {"weights": self.learner.weights.remote(), "status": self.learner.status.remote()}
+        self.poll, self.next_poll = None, 0.0  # the learner's status, asked every LEARNER_POLL_S
         self.status, self.latest_success, self.worker_state = {}, {}, [{} for _ in self.workers]
         self.restarting: set[int] = set()
         self.log.write({"kind": "status", "env_step": self.env_steps,
@@ -226,31 +231,33 @@ class Run:
         self._follow_schedule()
         self._evaluate()
         self._submit_runs()
-        waiting = [*self.runs, *self.polls.values(), self.learner_done,
-                   *([self.pending_eval[1]] if self.pending_eval else [])]
+        waiting = [*self.runs, self.learner_done, *([self.pending_eval[1]] if self.pending_eval else [])]
         ready, _ = ray.wait(waiting, num_returns=1, timeout=POLL_S)
         for ref in ready:
             if ref in self.runs:
                 self._finish_run(ref)
 
     def _poll_learner(self) -> None:
+        """Newer weights to every worker and train records, from one status call at a time
+        (asking more often would only take the learner's time)."""
         if _ready(self.learner_done):
             raise RunError(f"the learner stopped: {_cause_of(self.learner_done)}")
-        if _ready(self.polls["weights"]):
-            version, weights = ray.get(self.polls["weights"])
+        if self.poll is not None and _ready(self.poll):
+            status = ray.get(self.poll)
+            self.poll = None
+            version, weights = status["weights"]
             if version > self.version:
                 self.version, self.weights = version, weights
                 for worker in self.workers:
                     worker.set_weights.remote(version, weights)
-            self.polls["weights"] = self.learner.weights.remote()
-        if _ready(self.polls["status"]):
-            status = ray.get(self.polls["status"])
             metrics = status["last_metrics"]
             if metrics and metrics["updates"] != self.status.get("last_metrics", {}).get("updates"):
                 self.log.write({**metrics, "kind": "train", "env_step": self.env_steps,
                                 "time": time.time()})
             self.status = status
-            self.polls["status"] = self.learner.status.remote()
+        if self.poll is None and time.monotonic() >= self.next_poll:
+            self.poll = self.learner.status.remote()
+            self.next_poll = time.monotonic() + LEARNER_POLL_S
 
     def _follow_schedule(self) -> None:
         phase = self.schedule.phase_at(self.env_steps)

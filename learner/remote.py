@@ -2,7 +2,8 @@
 
     learner = RemoteLearner.options(num_cpus=1).remote(config.to_dict(), run_dir, address)
     done = learner.run.remote()                      # returns when stopped
-    version, weights = ray.get(learner.weights.remote())  # weights: an ObjectRef
+    status = ray.get(learner.status.remote())        # counters, last metrics, weights
+    version, weights = status["weights"]             # weights: an ObjectRef
     learner.stop.remote()
 
 Each published version is put into the object store once; actors receive it by reference, so
@@ -33,12 +34,11 @@ class LearnerActor:
         self.learner.close()
         return last
 
-    def weights(self) -> list:
-        """[version, ObjectRef of the acting weights] (version 0, None before the first)."""
-        return list(self._latest)
-
     def status(self) -> dict:
-        return {**self.learner.counters, "last_metrics": self.learner.last_metrics}
+        """Counters, the last logged metrics and `weights`: [version, ObjectRef of the acting
+        weights] (0, None before the first)."""
+        return {**self.learner.counters, "last_metrics": self.learner.last_metrics,
+                "weights": list(self._latest)}
 
     def task_boundary(self) -> None:
         self.learner.task_boundary()
