@@ -8,7 +8,9 @@ bare environment in the same run, and how fast the whole system runs on this mac
   transitions and resets. Target: actor >= 50 % of bare.
 - system: `cdreamer train --preset minigrid3-cpu` with 2 actors on 2 CPUs for a fixed time, at
   the preset's train ratio and at a tenth of it (short prefill and lead, so the steady state
-  starts soon); env steps/s and updates/s from the first to the last learner record.
+  starts soon); env steps/s and updates/s from the first to the last learner record, and the
+  updates/s as a ratio to the limit: the same learner alone (1 thread) against a replay server
+  filled with random episodes, measured in the same run.
 
 Bare and actor alternate `--reps` times; the table shows medians and the median of the
 per-rep ratios (this machine is shared and noisy).
@@ -29,10 +31,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from actors.envs import make_env
+from actors.envs import collect, make_env
 from actors.worker import EnvWorker
 from learner.agent import Agent
 from learner.config import load
+from learner.learner import Learner
+from replay_server.client import ReplayClient
 from replay_server.process import launch, wait_listening
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -99,9 +103,33 @@ def _suite(name: str, envs: int, address: str, reps: int, seconds: float) -> dic
             "verdict": "PASS" if ratio >= TARGET else "MISS"}
 
 
+def learner_alone(updates: int = 60) -> float:
+    """Updates/s of the minigrid3-cpu learner with nothing else running (1 torch thread)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        server = launch(Path(tmp) / "replay", "--capacity-steps", "100000", "--no-fsync")
+        try:
+            address = wait_listening(server)
+            env, rng = make_env("MiniGrid-DoorKey-5x5-v0", "symbolic"), np.random.default_rng(0)
+            with ReplayClient(address) as client:
+                for seed in range(60):
+                    client.insert([collect(env, lambda _: int(rng.integers(7)), seed=seed)])
+            config = load(["minigrid3-cpu"], ["train_ratio=1e9", "replay.prefill=0"])
+            learner = Learner(config, Path(tmp) / "run", address)
+            learner.run(max_updates=10)  # warm-up
+            start = time.perf_counter()
+            learner.run(max_updates=10 + updates)
+            rate = updates / (time.perf_counter() - start)
+            learner.close()
+            return rate
+        finally:
+            server.terminate()
+            server.wait(60)
+
+
 def system(seconds: float, train_ratio: float) -> dict:
     """A real `cdreamer train` for `seconds`, then SIGINT; rates from its records."""
-    settings = [f"train_ratio={train_ratio}", "replay.prefill=500", "run.max_lead=100"]
+    settings = [f"train_ratio={train_ratio}", "replay.prefill=500", "run.max_lead=100",
+                "learner.log_every=20"]
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp) / "run"
         proc = subprocess.Popen([sys.executable, "-m", "cdreamer", "train", "--preset",
@@ -129,10 +157,13 @@ def render(result: dict) -> str:
     for r in result["suites"]:
         lines.append(f"{r['suite']:<22}{r['envs']:>5}{r['bare_median']:>14.0f}"
                      f"{r['actor_median']:>15.0f}{r['ratio']:>8.2f}  {r['verdict']}")
-    lines.append("\nsystem: cdreamer train minigrid3-cpu, 2 actors, 2 CPUs")
+    alone = result["learner_alone_updates_per_s"]
+    lines.append(f"\nsystem: cdreamer train minigrid3-cpu, 2 actors, 2 CPUs; the learner alone: "
+                 f"{alone:.2f} updates/s")
     for s in result["system"]:
         lines.append(f"  train_ratio {s['train_ratio']:>5}: env steps/s {s['env_steps_per_s']:6.1f}, "
-                     f"updates/s {s['updates_per_s']:.2f} ({s['seconds']:.0f} s)")
+                     f"updates/s {s['updates_per_s']:.2f} = {s['updates_per_s'] / alone:.2f} of "
+                     f"the learner alone ({s['seconds']:.0f} s)")
     return "\n".join(lines)
 
 
@@ -148,7 +179,7 @@ def main(argv: list[str] | None = None) -> None:
     suites = [suite(name, envs, args.reps, args.seconds) for name in SUITES for envs in ENVS]
     result = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
               "python": platform.python_version(), "torch": torch.__version__,
-              "reps": args.reps, "suites": suites,
+              "reps": args.reps, "suites": suites, "learner_alone_updates_per_s": learner_alone(),
               "system": [system(args.system_seconds, ratio) for ratio in (80.0, 8.0)]}
     print(render(result))
     args.out.parent.mkdir(parents=True, exist_ok=True)
