@@ -36,6 +36,7 @@ from cdreamer.records import RunLog, read_records
 from learner.config import Config, from_snapshot
 from learner.remote import RemoteLearner
 from replay_server.admission import ADMISSIONS
+from replay_server.cli import TOKEN_ENV
 from replay_server.client import ReplayClient
 from replay_server.process import launch, wait_listening
 from replay_server.sampling import SAMPLINGS
@@ -166,11 +167,12 @@ class Run:
             flags = ["--capacity-steps", str(cfg.capacity_steps), "--admission", cfg.admission,
                      "--sampling", cfg.sampling, "--seed", str(self.config.seed),
                      *(["--host", "0.0.0.0"] if cluster else []),
-                     *([] if cfg.fsync else ["--no-fsync"]),
-                     *(["--auth-token", self.settings["token"]] if self.settings["token"] else [])]
+                     *([] if cfg.fsync else ["--no-fsync"])]
+            token = {TOKEN_ENV: self.settings["token"]} if self.settings["token"] else {}
             (self.dir / "logs").mkdir(exist_ok=True)
-            with open(self.dir / "logs" / "replay_server.log", "a") as err:
-                self.server = launch(self.dir / "replay", *flags, stderr=err, new_session=True)
+            with open(self.dir / "logs" / "replay_server.log", "a") as err:  # token not in argv
+                self.server = launch(self.dir / "replay", *flags, env=token, stderr=err,
+                                     new_session=True)
             try:
                 address = wait_listening(self.server, timeout=120)
             except (RuntimeError, TimeoutError) as e:

@@ -72,8 +72,10 @@ def output(log) -> str:
 
 def test_a_run_trains_evaluates_switches_tasks_and_survives_a_dead_actor(tmp_path, log):
     run_dir = tmp_path / "run"
-    proc = train(run_dir, log)
+    proc = train(run_dir, log, "--token", "s3cret")  # every component authenticates
     wait_for(run_dir, lambda rs: any(r["kind"] == "actors" and all(r["pid"]) for r in rs), proc)
+    server_pid = records(run_dir, "status")[0]["replay_pid"]
+    assert b"s3cret" not in open(f"/proc/{server_pid}/cmdline", "rb").read()  # not shown by ps
     victim = next(r for r in records(run_dir, "actors") if all(r["pid"]))["pid"][0]
     os.kill(victim, signal.SIGKILL)  # Ray restarts the worker; the run goes on
     assert proc.wait(240) == 0, output(log)
