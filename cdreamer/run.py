@@ -184,7 +184,6 @@ class Run:
 
     def _env_steps(self) -> int:
         info = self.replay.info()
-        self.info = info
         return info["steps_received"] - info["episodes_received"]
 
     def stop(self, event: str = "stopped") -> None:
