@@ -8,6 +8,7 @@ COMMANDS = {
     "resume": ("cdreamer.train:resume", "continue a stopped or killed run from its run dir"),
     "report": ("cdreamer.report:main", "metrics, curves and plots of many runs, by method"),
     "sweep": ("cdreamer.sweep:main", "every (variant, seed) as a trial on a Ray cluster, then the report"),
+    "retention": ("cdreamer.retention:main", "replay composition per admission rule over a task sequence"),
     "replay-server": ("replay_server.cli:main", "run the standalone replay server"),
     "learner": ("learner.cli:main", "train the Dreamer learner from a replay server"),
 }
