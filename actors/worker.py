@@ -67,8 +67,9 @@ class EnvWorker:
     def run(self, steps: int) -> dict:
         """Steps every environment `steps` times. Returns what this call finished: env steps of
         the episodes inserted (the steps of unfinished ones count when they finish), their
-        returns, and the weight version and task now held."""
-        returns, env_steps = [], 0
+        returns and successes (terminal with a positive last reward, as the evaluator counts
+        them), and the weight version and task now held."""
+        returns, successes, env_steps = [], 0, 0
         for _ in range(steps):
             actions = self._act()
             for i, env in enumerate(self.envs):
@@ -77,10 +78,12 @@ class EnvWorker:
                     self.episodes[i][key].append(value)
                 if step["is_last"]:
                     env_steps += len(self.episodes[i]["is_first"]) - 1
+                    successes += bool(step["is_terminal"] and step["reward"] > 0)
                     returns.append(self._finish(i))
                     continue
                 self.steps[i] = env.step(int(actions[i]))
         return {"env_steps": env_steps, "episodes": len(returns), "returns": returns,
+                "successes": successes,
                 "version": self.version, "task": self.task, "pid": os.getpid()}
 
     def _act(self) -> np.ndarray:

@@ -6,6 +6,9 @@ Record kinds and their keys:
                                                            repeated per cycle
     eval    {kind, env_step, task, task_index, episodes, success, return}
     replay  {kind, env_step, steps_by_task}                the buffer's composition at each eval
+    collect {kind, env_step, task, episodes, return, success}  the actors' own episodes finished
+                                                           since the previous eval (mean return,
+                                                           success fraction), per task
     actors  {kind, env_step, version, task, pid}            each worker's latest, at each eval
     train   {kind, env_step, time, updates, ...learner metrics}  (time: Unix seconds)
     phase   {kind, env_step, task, phase}                   a task boundary was crossed
@@ -21,6 +24,7 @@ RECORD_KEYS = {
     "run": {"kind", "method", "seed", "tasks", "steps_per_task"},
     "eval": {"kind", "env_step", "task", "task_index", "episodes", "success", "return"},
     "replay": {"kind", "env_step", "steps_by_task"},
+    "collect": {"kind", "env_step", "task", "episodes", "return", "success"},
 }
 
 
@@ -51,9 +55,9 @@ class RunLog:
 
     def _scalars(self, record: dict) -> None:
         kind, step = record["kind"], record.get("env_step", 0)
-        if kind == "eval":
+        if kind in ("eval", "collect"):
             for key in ("success", "return"):
-                self._tb.add_scalar(f"eval_{key}/{record['task']}", record[key], step)
+                self._tb.add_scalar(f"{kind}_{key}/{record['task']}", record[key], step)
         elif kind == "replay":
             total = max(sum(record["steps_by_task"].values()), 1)
             for task, steps in record["steps_by_task"].items():

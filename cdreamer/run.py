@@ -121,12 +121,7 @@ class Run:
         address = self._start_replay(cluster=ray_address is not None)
         self.env_steps = self._env_steps()
         if not ray.is_initialized():
-            try:
-                ray.init(address=ray_address, num_cpus=None if ray_address else num_cpus,
-                         include_dashboard=False, log_to_driver=False)
-            except Exception as e:  # Ray raises plain Exception / ConnectionError here
-                raise RunError(f"Ray did not start{f' at {ray_address}' if ray_address else ''}: "
-                               f"{e}") from None
+            _start_ray(ray_address, num_cpus)
             self._ray_started = True
         config, token = cfg.to_dict(), self.settings["token"]
         self.phase = self.schedule.phase_at(self.env_steps)
@@ -155,6 +150,7 @@ class Run:
         self.runs = {w.run.remote(run.chunk_steps): i for i, w in enumerate(self.workers)}
         self.poll, self.next_poll = None, 0.0  # the learner's status, asked every LEARNER_POLL_S
         self.status, self.latest_success, self.worker_state = {}, {}, [{} for _ in self.workers]
+        self.collected: dict[str, list] = {}  # task -> [episodes, return sum, successes] since the last eval
         self.restarting: set[int] = set()
         self.log.write({"kind": "status", "env_step": self.env_steps,
                         "event": "resumed" if evals else "started", "replay_address": address,
@@ -281,6 +277,11 @@ class Run:
             self.log.write({"kind": "replay", "env_step": point, "steps_by_task": groups})
             self.log.write({"kind": "actors", "env_step": point, **{
                 key: [w.get(key) for w in self.worker_state] for key in ("version", "task", "pid")}})
+            for task, (episodes, total_return, successes) in self.collected.items():
+                self.log.write({"kind": "collect", "env_step": point, "task": task,
+                                "episodes": episodes, "return": total_return / episodes,
+                                "success": successes / episodes})
+            self.collected = {}
             for record in results:
                 self.log.write({"kind": "eval", "env_step": point, **record})
                 self.latest_success[record["task"]] = record["success"]
@@ -309,7 +310,7 @@ class Run:
     def _finish_run(self, ref) -> None:
         i = self.runs.pop(ref)
         try:
-            self.worker_state[i] = ray.get(ref)
+            self.worker_state[i] = state = ray.get(ref)
         except ray.exceptions.RayActorError as e:  # Ray restarts it
             if i not in self.restarting:
                 self.restarting.add(i)
@@ -324,6 +325,10 @@ class Run:
             return
         except ray.exceptions.RayTaskError as e:
             raise RunError(f"worker {i} failed: {cause(e)}") from None
+        if state["episodes"]:
+            counts = self.collected.setdefault(state["task"], [0, 0.0, 0])
+            for k, value in enumerate((state["episodes"], sum(state["returns"]), state["successes"])):
+                counts[k] += value
         if i in self.restarting:
             self.restarting.discard(i)
             self.log.write({"kind": "status", "env_step": self.env_steps,
@@ -366,3 +371,18 @@ def _cause_of(ref) -> str:
         return "it returned early"
     except ray.exceptions.RayError as e:
         return cause(e)
+
+
+def _start_ray(ray_address: str | None, num_cpus: int | None, tries: int = 3) -> None:
+    """Joins `ray_address`, or starts a local Ray; a local start is retried, as its GCS
+    sometimes misses its start-up deadline on a busy machine ("timed out during startup")."""
+    for attempt in range(1 if ray_address else tries):
+        try:
+            ray.init(address=ray_address, num_cpus=None if ray_address else num_cpus,
+                     include_dashboard=False, log_to_driver=False)
+            return
+        except Exception as e:  # Ray raises plain Exception / ConnectionError here
+            error = e
+            ray.shutdown()
+    raise RunError(f"Ray did not start{f' at {ray_address}' if ray_address else ''}: "
+                   f"{error}") from None

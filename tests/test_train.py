@@ -95,6 +95,10 @@ def test_a_run_trains_evaluates_switches_tasks_and_survives_a_dead_actor(tmp_pat
     replay = records(run_dir, "replay")
     assert [r["env_step"] for r in replay] == points
     assert set(replay[-1]["steps_by_task"]) == set(TASKS)  # every task's episodes reached it
+    collect = records(run_dir, "collect")  # the actors' own episodes, per task, each phase
+    assert {r["task"] for r in collect} == set(TASKS)
+    assert all(r["episodes"] > 0 and 0 <= r["success"] <= 1 for r in collect)
+    assert sum(r["episodes"] for r in collect) >= 3 * STEPS // 40  # each at most 40 steps
     phases = records(run_dir, "phase")
     assert [(p["task"], p["phase"]) for p in phases] == [(TASKS[1], 1), (TASKS[2], 2)]
     assert all(STEPS * p["phase"] <= p["env_step"] < STEPS * p["phase"] + 200 for p in phases)
