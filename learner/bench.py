@@ -1,5 +1,6 @@
-"""`python -m learner.bench [--preset tiny|XS|S] [--algo dreamerv2|dreamerv3]
-[--obs pixels|symbolic] [--updates N] [--out PATH] [--profile]`.
+"""`python -m learner.bench [--preset tiny|XS|S|minigrid3|minihack4|minihack8]
+[--algo dreamerv2|dreamerv3] [--obs pixels|symbolic] [--length T] [--runs naive,full,p2e]
+[--device cpu|cuda] [--threads N] [--updates N] [--out PATH] [--profile]`.
 
 Seconds per `Agent.update` step (world model + actor-critic), with and without Plan2Explore,
 on random batches of 16 x 64 made once up front, 2 threads, CPU, fixed seeds; median and IQR
@@ -10,6 +11,9 @@ one Adam step). Each configuration lives in a fresh worker process; the workers 
 update each per round, so load bursts hit them alike, and ratios are medians of per-round ones.
 Peak memory is each worker's own RSS high-water mark (getrusage); tracemalloc would miss it,
 as tensors come from torch's C++ allocator. `rss_base_mb`: the mark before the model is built.
+The paper presets (minigrid3, minihack4, minihack8) are timed as the paper ran them:
+DreamerV2 sizes, 16 x 50, their own action count; `--runs full` skips the slow reference.
+`--device cuda` times on the GPU (synchronised after each update; deploy/gpu_measure.sh).
 `--profile` instead prints the top ops of one update (torch.profiler, self CPU time) and the
 learner functions by cumulative time (cProfile).
 """
@@ -37,34 +41,36 @@ from learner.config import load
 from learner.nets import ACTIVATIONS, make_encoder_decoder
 
 ROOT = Path(__file__).resolve().parents[1]
-BATCH, LENGTH, ACTIONS, THREADS, SEED = 16, 64, 7, 2, 0
+BATCH, SEED = 16, 0
 OBS = {"pixels": ((64, 64, 3), 256), "symbolic": ((7, 7, 3), 11)}  # shape, values < high
+PAPER_ACTIONS = {"minigrid3": 7, "minihack4": 8, "minihack8": 8}  # other presets: 7
 RUNS = ("naive", "full", "p2e")
 SHEEPRL_XS_PIXELS_S = 7.5  # sheeprl 0.8.4, DreamerV3 XS, 64x64 pixels, 16 x 64, these 2 cores
 
 
-def make_batch(obs: str, gen: torch.Generator) -> dict[str, torch.Tensor]:
+def make_batch(obs: str, gen: torch.Generator, length: int, actions: int
+               ) -> dict[str, torch.Tensor]:
     shape, high = OBS[obs]
-    is_first = (torch.arange(LENGTH) == 0).expand(BATCH, -1).clone()
-    action = F.one_hot(torch.randint(0, ACTIONS, (BATCH, LENGTH), generator=gen), ACTIONS)
-    return {"obs": torch.randint(0, high, (BATCH, LENGTH, *shape), generator=gen,
+    is_first = (torch.arange(length) == 0).expand(BATCH, -1).clone()
+    action = F.one_hot(torch.randint(0, actions, (BATCH, length), generator=gen), actions)
+    return {"obs": torch.randint(0, high, (BATCH, length, *shape), generator=gen,
                                  dtype=torch.uint8),
-            "action": action.float(), "reward": torch.randn(BATCH, LENGTH, generator=gen),
-            "is_first": is_first, "is_terminal": torch.zeros(BATCH, LENGTH, dtype=torch.bool),
-            "valid": torch.ones(BATCH, LENGTH, dtype=torch.bool)}
+            "action": action.float(), "reward": torch.randn(BATCH, length, generator=gen),
+            "is_first": is_first, "is_terminal": torch.zeros(BATCH, length, dtype=torch.bool),
+            "valid": torch.ones(BATCH, length, dtype=torch.bool)}
 
 
 class NaiveWorldModel(nn.Module):
     """What a straightforward implementation costs: GRUCell RSSM, a Python loop over time,
     posterior and prior per step, straight-through samples, KL + reconstruction, Adam."""
 
-    def __init__(self, obs: str, config):
+    def __init__(self, obs: str, config, actions: int):
         super().__init__()
         m, act = config.model, ACTIVATIONS[config.model.act]
         self.stoch, self.classes = m.stoch, m.classes
         latent = m.stoch * m.classes
         self.encoder, self.decoder = make_encoder_decoder(OBS[obs][0], "uint8", m.deter + latent, m)
-        self.img_in = nn.Sequential(nn.Linear(latent + ACTIONS, m.units), act())
+        self.img_in = nn.Sequential(nn.Linear(latent + actions, m.units), act())
         self.gru = nn.GRUCell(m.units, m.deter)
         self.prior = nn.Sequential(nn.Linear(m.deter, m.units), act(), nn.Linear(m.units, latent))
         self.post = nn.Sequential(nn.Linear(m.deter + self.encoder.out_dim, m.units), act(),
@@ -80,10 +86,11 @@ class NaiveWorldModel(nn.Module):
 
     def train_step(self, batch: dict[str, torch.Tensor]) -> float:
         embed = self.encoder(batch["obs"])
-        h = embed.new_zeros(BATCH, self.gru.hidden_size)
-        z = embed.new_zeros(BATCH, self.stoch * self.classes)
+        batch_size, length = embed.shape[:2]
+        h = embed.new_zeros(batch_size, self.gru.hidden_size)
+        z = embed.new_zeros(batch_size, self.stoch * self.classes)
         feats, posts, priors = [], [], []
-        for t in range(LENGTH):
+        for t in range(length):
             keep = (~batch["is_first"][:, t]).float().unsqueeze(-1)
             h, z = h * keep, z * keep
             h = self.gru(self.img_in(torch.cat([z, batch["action"][:, t] * keep], -1)), h)
@@ -105,43 +112,48 @@ def max_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
 
 
-def batches(obs: str) -> list[dict[str, torch.Tensor]]:
+def batches(args) -> list[dict[str, torch.Tensor]]:
     """Two fixed random batches (updates alternate between them); also sets threads and seed."""
-    torch.set_num_threads(THREADS)
+    torch.set_num_threads(args.threads)
     torch.manual_seed(SEED)
     gen = torch.Generator().manual_seed(SEED)
-    return [make_batch(obs, gen) for _ in range(2)]
+    return [{k: v.to(args.device) for k, v in make_batch(
+        args.obs, gen, args.length, args.actions).items()} for _ in range(2)]
 
 
 def build(args, run: str):
     """(update function, parameter counts per part)."""
     config = load([args.algo, args.preset] + (["p2e"] if run == "p2e" else []),
-                  [f"batch_size={BATCH}", f"batch_length={LENGTH}"])
+                  [f"batch_size={BATCH}", f"batch_length={args.length}"])
     if run == "naive":
-        model = NaiveWorldModel(args.obs, config)
+        model = NaiveWorldModel(args.obs, config, args.actions).to(args.device)
         return model.train_step, {"world_model": sum(p.numel() for p in model.parameters())}
-    agent = Agent(OBS[args.obs][0], "uint8", ACTIONS, config)
+    agent = Agent(OBS[args.obs][0], "uint8", args.actions, config).to(args.device)
     return agent.update, agent.num_parameters()
 
 
 def worker(args) -> None:
     """One configuration in this fresh process: prints its sizes, then times one update per
     line read from stdin (the index of the update), so the parent can interleave configs."""
-    data = batches(args.obs)
+    data = batches(args)
     base = max_rss_mb()
     step, params = build(args, args.worker)
     print(json.dumps({"params": {**params, "total": sum(params.values())},
                       "rss_base_mb": base}), flush=True)
+    cuda = args.device.startswith("cuda")
     for line in sys.stdin:
         start = time.perf_counter()
         step(data[int(line) % 2])
-        print(json.dumps({"s": time.perf_counter() - start, "rss_peak_mb": max_rss_mb()}),
-              flush=True)
+        if cuda:
+            torch.cuda.synchronize()
+        print(json.dumps({"s": time.perf_counter() - start, "rss_peak_mb": max_rss_mb(),
+                          **({"gpu_peak_mb": torch.cuda.max_memory_allocated() / 2**20}
+                             if cuda else {})}), flush=True)
 
 
 def profile(args) -> None:
     """One full update after a warm-up: top ops by self CPU time, learner functions by time."""
-    data = batches(args.obs)
+    data = batches(args)
     step, _ = build(args, "full")
     step(data[0])
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU],
@@ -159,17 +171,19 @@ def profile(args) -> None:
 def bench(args) -> dict:
     """Round-robin over one worker process per configuration, one update at a time, so that
     the machine's bursts of load hit every configuration alike; ratios are per round."""
-    common = ["--preset", args.preset, "--algo", args.algo, "--obs", args.obs]
+    common = ["--preset", args.preset, "--algo", args.algo, "--obs", args.obs,
+              "--length", str(args.length), "--device", args.device,
+              "--threads", str(args.threads)]
     procs = {run: subprocess.Popen([sys.executable, "-m", "learner.bench", *common,
                                     "--worker", run], cwd=ROOT, text=True,
                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE)
-             for run in RUNS}
+             for run in args.runs}
     runs = {run: {**json.loads(p.stdout.readline()), "times_s": []} for run, p in procs.items()}
     for i in range(args.warmup + args.updates):
         for run, p in procs.items():
             print(i, file=p.stdin, flush=True)
             out = json.loads(p.stdout.readline())
-            runs[run]["rss_peak_mb"] = out["rss_peak_mb"]
+            runs[run].update({k: v for k, v in out.items() if k != "s"})
             if i >= args.warmup:
                 runs[run]["times_s"].append(out["s"])
         print(f"  round {i + 1}/{args.warmup + args.updates}", file=sys.stderr, flush=True)
@@ -179,15 +193,16 @@ def bench(args) -> dict:
     for r in runs.values():
         q1, r["median_s"], q3 = statistics.quantiles(r["times_s"], n=4, method="inclusive")
         r["iqr_s"] = q3 - q1
-    ratio = lambda run: statistics.median(
+    ratios = {f"{run}_over_naive": statistics.median(
         a / b for a, b in zip(runs[run]["times_s"], runs["naive"]["times_s"]))
+        for run in ("full", "p2e") if run in runs and "naive" in runs}
     result = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
               "torch": torch.__version__, "python": platform.python_version(),
               "cpus": os.cpu_count(), "load_avg_1_5_15": os.getloadavg(),
-              "preset": args.preset, "algo": args.algo, "obs": args.obs,
-              "batch": [BATCH, LENGTH], "threads": THREADS,
-              "warmup": args.warmup, "updates": args.updates, "runs": runs,
-              "full_over_naive": ratio("full"), "p2e_over_naive": ratio("p2e"),
+              "preset": args.preset, "algo": args.algo, "obs": args.obs, "device": args.device,
+              **({"gpu": torch.cuda.get_device_name()} if args.device.startswith("cuda") else {}),
+              "batch": [BATCH, args.length], "actions": args.actions, "threads": args.threads,
+              "warmup": args.warmup, "updates": args.updates, "runs": runs, **ratios,
               "target_full_over_naive": 1.0}
     if (args.preset, args.algo, args.obs) == ("XS", "dreamerv3", "pixels"):
         result.update({"sheeprl_0.8.4_s": SHEEPRL_XS_PIXELS_S, "target_full_over_sheeprl": 0.5,
@@ -197,7 +212,8 @@ def bench(args) -> dict:
 
 def report(result: dict) -> None:
     print(f"learner bench: {result['preset']} {result['algo']} {result['obs']}, batch "
-          f"{BATCH} x {LENGTH}, {THREADS} threads, {result['warmup']} warm-up + "
+          f"{BATCH} x {result['batch'][1]}, {result['threads']} threads, {result['device']}, "
+          f"{result['warmup']} warm-up + "
           f"{result['updates']} timed updates, torch {result['torch']}")
     print(f"{'run':<6} {'median s':>9} {'IQR s':>7} {'peak RSS MB':>12} {'base MB':>8} "
           f"{'params':>11}")
@@ -206,9 +222,12 @@ def report(result: dict) -> None:
         print(f"{run:<6} {r['median_s']:>9.3f} {r['iqr_s']:>7.3f} {r['rss_peak_mb']:>12.0f} "
               f"{r['rss_base_mb']:>8.0f} {r['params']['total']:>11,}")
     for run in ("full", "p2e"):
-        print(f"params {run}: " + ", ".join(f"{k} {v:,}" for k, v in runs[run]["params"].items()))
-    print(f"full / naive_wm_only  {result['full_over_naive']:.2f}  (target <= 1.0)")
-    print(f"p2e / naive_wm_only   {result['p2e_over_naive']:.2f}")
+        if run in runs:
+            parts = runs[run]["params"].items()
+            print(f"params {run}: " + ", ".join(f"{k} {v:,}" for k, v in parts))
+        if f"{run}_over_naive" in result:
+            print(f"{run} / naive_wm_only  {result[f'{run}_over_naive']:.2f}"
+                  + ("  (target <= 1.0)" if run == "full" else ""))
     if "full_over_sheeprl" in result:
         print(f"full / sheeprl 0.8.4 ({SHEEPRL_XS_PIXELS_S} s)  {result['full_over_sheeprl']:.2f}"
               f"  (target <= 0.5)")
@@ -217,16 +236,27 @@ def report(result: dict) -> None:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m learner.bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--preset", default="XS", choices=("tiny", "XS", "S"))
-    parser.add_argument("--algo", default="dreamerv3", choices=("dreamerv2", "dreamerv3"))
+    parser.add_argument("--preset", default="XS", choices=("tiny", "XS", "S", *PAPER_ACTIONS))
+    parser.add_argument("--algo", choices=("dreamerv2", "dreamerv3"),
+                        help="dreamerv3; a paper preset: dreamerv2")
     parser.add_argument("--obs", default="pixels", choices=tuple(OBS))
+    parser.add_argument("--length", type=int, help="batch length (64; a paper preset: 50)")
+    parser.add_argument("--runs", default=",".join(RUNS), help="which configurations to time")
+    parser.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--updates", type=int, help="timed updates (5; tiny: 20)")
     parser.add_argument("--warmup", type=int, help="untimed updates first (2; tiny: 3)")
     parser.add_argument("--out", type=Path, help="docs/bench/learner_<preset>_<algo>_<obs>.json")
     parser.add_argument("--profile", action="store_true", help="profile one update instead")
     parser.add_argument("--worker", choices=RUNS, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    tiny = args.preset == "tiny"
+    tiny, paper = args.preset == "tiny", args.preset in PAPER_ACTIONS
+    args.algo = args.algo or ("dreamerv2" if paper else "dreamerv3")
+    args.length = args.length or (50 if paper else 64)
+    args.actions = PAPER_ACTIONS.get(args.preset, 7)
+    args.runs = args.runs.split(",")
+    if not set(args.runs) <= set(RUNS):
+        parser.error(f"--runs: choose from {','.join(RUNS)}")
     args.updates = (20 if tiny else 5) if args.updates is None else args.updates
     args.warmup = (3 if tiny else 2) if args.warmup is None else args.warmup
     if args.updates < 2 or args.warmup < 0:

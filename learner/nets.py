@@ -48,12 +48,14 @@ def mlp(inp: int, out: int, units: int, layers: int, norm: bool, act: str,
 
 
 class LayerNormGRU(nn.Module):
-    """GRU with one fused LayerNorm'd projection and update bias -1 (Hafner's RSSM cell)."""
+    """GRU with one fused LayerNorm'd projection and update bias -1 (Hafner's RSSM cell). The
+    LayerNorm is there whatever `model.norm` says: the authors' Minigrid runs had no other
+    normalisation, but this one always."""
 
-    def __init__(self, inp: int, size: int, norm: bool = True):
+    def __init__(self, inp: int, size: int):
         super().__init__()
-        self.project = nn.Linear(inp + size, 3 * size, bias=not norm)
-        self.norm = nn.LayerNorm(3 * size) if norm else nn.Identity()
+        self.project = nn.Linear(inp + size, 3 * size, bias=False)
+        self.norm = nn.LayerNorm(3 * size)
 
     def forward(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         reset, cand, update = self.norm(self.project(torch.cat([x, h], -1))).chunk(3, -1)

@@ -129,7 +129,9 @@ p2e:
 
 # The paper's task sequences (DreamerV2 settings are the defaults). Add `p2e` for Plan2Explore
 # and `--set replay.admission=reservoir` (etc.) for a replay strategy.
-minigrid3:
+minigrid3:  # the authors' train_minigrid.py: entropy 3e-3, no LayerNorm outside the GRU
+  model: {norm: false}
+  behavior: {entropy: 3.0e-3}
   run: {tasks: [minigrid3], steps_per_task: [750000], obs_mode: pixels}
   replay: {capacity_steps: 2000000}
   eval: {every: 10000}

@@ -27,7 +27,7 @@ class RSSM(nn.Module):
         self.img_in_stoch = nn.Linear(s * c, u, bias=False)
         self.img_in_action = nn.Linear(action_dim, u, bias=not norm)
         self.img_in_post = nn.Sequential(*([nn.LayerNorm(u)] if norm else []), ACTIVATIONS[act]())
-        self.gru = LayerNormGRU(u, d, norm)
+        self.gru = LayerNormGRU(u, d)
         self.prior_net = nn.Sequential(dense(d, u, norm, act), nn.Linear(u, s * c))
         self.obs_deter = nn.Linear(d, u, bias=False)
         self.obs_embed = nn.Linear(embed_dim, u, bias=not norm)
