@@ -146,13 +146,25 @@ minihack8:
   replay: {capacity_steps: 2000000}
   eval: {every: 50000}
 
-# CPU scale for 2 cores: symbolic observations, the tiny model, small budgets.
+# CPU scale for 2 cores: symbolic observations, the tiny model, small budgets. minigrid3-cpu
+# takes about 30 min per run here (7.4k updates of 4 x 16 at ~5/s); the smallest variant of each
+# task (random success in its own time limit: 8 % DoorKey-5x5, 20 % / 8 % the two crossings);
+# DreamerV3's loss details (zero-initialised reward and critic: DreamerV2's MSE heads made up
+# values the actor chased, greedy success fell below random); capacity = one task's steps.
 minigrid3-cpu:
   <<: *tiny
-  run: {tasks: [MiniGrid-DoorKey-5x5-v0, MiniGrid-SimpleCrossingS9N1-v0, MiniGrid-LavaCrossingS9N1-v0],
-        steps_per_task: [30000], obs_mode: symbolic, envs_per_actor: 4}
-  replay: {capacity_steps: 100000, prefill: 2000, fsync: false}
-  eval: {every: 5000, episodes: 10}
+  algo: dreamerv3
+  batch_length: 16
+  model: {deter: 128, units: 128, layers: 2, cnn_depth: 8, embed: 128, grid_embed: 8,
+          stoch: 16, classes: 16, act: silu, unimix: 0.01}
+  world_model: {kl_free: 1.0, lr: 3.0e-4, eps: 1.0e-8, clip: 1000.0}
+  behavior: {discount: 0.99, actor_lr: 1.0e-4, critic_lr: 1.0e-4, entropy: 1.0e-3,
+             slow_critic_every: 1, slow_critic_mix: 0.02, return_norm: true}
+  train_ratio: 8.0
+  run: {tasks: [MiniGrid-DoorKey-5x5-v0, MiniGrid-SimpleCrossingS5N1, MiniGrid-LavaCrossingS5N1],
+        steps_per_task: [20000], obs_mode: symbolic, envs_per_actor: 4, time_limit: 250}
+  replay: {capacity_steps: 20000, prefill: 1000, fsync: false}
+  eval: {every: 4000, episodes: 10}
 minihack4-cpu:
   <<: *tiny
   behavior: {actor_lr: 1.0e-4, critic_lr: 1.0e-4}

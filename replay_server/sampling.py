@@ -1,10 +1,10 @@
 """Sampling rules: which stored episode each sequence of a batch comes from.
 
 A rule turns a `Catalog` (per-episode arrays, arrival order) into a draw
-function `draw(rng, count) -> positions into the catalog`. The start of the
-sequence inside the chosen episode is then uniform over the positions where a
-whole sequence fits (`start_positions`); an episode shorter than the sequence
-starts at 0 and the rest of the row is padding (`valid` false).
+function `draw(rng, count) -> positions into the catalog`. The sequence inside the
+chosen episode is then placed so that every step of the episode is equally likely
+to be in it (`start_positions`); an episode shorter than the sequence starts at 0
+and the rest of the row is padding (`valid` false).
 """
 
 from collections.abc import Callable
@@ -34,7 +34,14 @@ def draw_weighted(weights: np.ndarray) -> Draw:
 
 
 def start_positions(rng: np.random.Generator, steps: np.ndarray, length: int) -> np.ndarray:
-    return rng.integers(0, np.maximum(steps - length, 0) + 1)
+    """Starts [N] of `length`-step sequences in episodes of `steps` [N]: uniform over the
+    n + L - 1 windows that overlap an episode of n steps, each moved inside it. Every step is
+    then in a sequence with probability L / (n + L - 1), steps within L of either end up to
+    (2L - 1) / (n + L - 1). A start uniform over the n - L + 1 windows that fit would put the
+    last step (where a sparse task's reward is) in a sequence L times less often than a
+    middle step: 16x for 16-step sequences, which kept Minigrid's goal reward unlearned."""
+    overlapping = rng.integers(-(length - 1), steps)
+    return np.clip(overlapping, 0, np.maximum(steps - length, 0))
 
 
 class Uniform:

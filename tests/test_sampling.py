@@ -59,10 +59,22 @@ def test_uncertainty_draws_in_proportion_to_score_and_uniformly_when_all_zero():
     assert_matches(frequencies(Uncertainty(), catalog([20, 80], score=[0, 0])), [1, 1])
 
 
-@pytest.mark.parametrize("steps,length,starts", [(10, 4, range(7)), (4, 4, [0]), (3, 8, [0])])
-def test_start_positions_are_uniform_where_a_whole_sequence_fits(steps, length, starts):
+@pytest.mark.parametrize("steps,length", [(10, 4), (50, 16), (4, 4), (3, 8)])
+def test_an_episodes_last_step_is_in_a_sequence_as_often_as_a_middle_one(steps, length):
     drawn = start_positions(np.random.default_rng(0), np.full(DRAWS, steps), length)
-    freq = np.bincount(drawn, minlength=steps) / DRAWS
-    expected = np.zeros(steps)
-    expected[list(starts)] = 1
-    assert_matches(freq, expected)
+    assert drawn.min() >= 0 and drawn.max() <= max(steps - length, 0)
+    covered = np.zeros(steps)
+    for start, count in enumerate(np.bincount(drawn, minlength=steps)):
+        covered[start:start + length] += count / DRAWS
+    if steps <= length:
+        assert (covered == 1).all()
+        return
+    base = length / (steps + length - 1)
+    # A step's inclusion is Bernoulli over DRAWS draws: 4 standard errors of the largest.
+    tolerance = 4 * np.sqrt(2 * base / DRAWS)
+    middle = covered[length:steps - length]
+    if middle.size:
+        assert np.abs(middle - base).max() <= tolerance
+    assert abs(covered[-1] - base) <= tolerance and abs(covered[0] - base) <= tolerance
+    assert covered.min() >= base - tolerance
+    assert covered.max() <= (2 * length - 1) / (steps + length - 1) + tolerance

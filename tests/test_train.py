@@ -11,7 +11,7 @@ import pytest
 
 from cdreamer.records import RECORD_KEYS, read_records
 
-TASKS = ["MiniGrid-DoorKey-5x5-v0", "MiniGrid-SimpleCrossingS9N1-v0", "MiniGrid-LavaCrossingS9N1-v0"]
+TASKS = ["MiniGrid-DoorKey-5x5-v0", "MiniGrid-SimpleCrossingS5N1", "MiniGrid-LavaCrossingS5N1"]
 STEPS = 600  # per task
 SHORT = ["--num-cpus", "2", "--no-progress"]
 SETTINGS = [f"run.steps_per_task=[{STEPS}]", "run.time_limit=40", "run.chunk_steps=10",
@@ -82,7 +82,7 @@ def test_a_run_trains_evaluates_switches_tasks_and_survives_a_dead_actor(tmp_pat
     assert "Traceback" not in output(log)
 
     run = records(run_dir, "run")
-    assert run == [{"kind": "run", "method": "dreamerv2/fifo", "seed": 0, "tasks": TASKS,
+    assert run == [{"kind": "run", "method": "dreamerv3/fifo", "seed": 0, "tasks": TASKS,
                     "steps_per_task": [STEPS] * 3}]
     evals = records(run_dir, "eval")
     assert all(set(r) == RECORD_KEYS["eval"] for r in evals)
