@@ -17,7 +17,7 @@ SHORT = ["--num-cpus", "2", "--no-progress"]
 SETTINGS = [f"run.steps_per_task=[{STEPS}]", "run.time_limit=40", "run.chunk_steps=10",
             "run.max_lead=200", "replay.prefill=200", f"eval.every={STEPS}", "eval.episodes=2",
             "train_ratio=2", "learner.publish_every=3", "learner.log_every=3",
-            "learner.checkpoint_every=10"]
+            "learner.checkpoint_every=10", "replay.capacity_steps=100000"]
 
 
 def cdreamer(*args, log):
@@ -157,7 +157,7 @@ def test_stop_kill_and_resume_count_every_env_step_once(tmp_path, log, start_ser
         elif r["kind"] == "train":
             current.append(r["updates"])
     segments.append(current)
-    assert all(seg == sorted(seg) and seg for seg in segments)
+    assert all(seg == sorted(seg) and seg for seg in segments), segments
     assert segments[1][0] > segments[0][-1]
     assert segments[1][-1] - 10 <= segments[2][0] - 3
 
