@@ -121,7 +121,7 @@ class Run:
         address = self._start_replay(cluster=ray_address is not None)
         self.env_steps = self._env_steps()
         if not ray.is_initialized():
-            _start_ray(ray_address, num_cpus)
+            start_ray(ray_address, num_cpus)
             self._ray_started = True
         config, token = cfg.to_dict(), self.settings["token"]
         self.phase = self.schedule.phase_at(self.env_steps)
@@ -373,12 +373,13 @@ def _cause_of(ref) -> str:
         return cause(e)
 
 
-def _start_ray(ray_address: str | None, num_cpus: int | None, tries: int = 3) -> None:
-    """Joins `ray_address`, or starts a local Ray; a local start is retried, as its GCS
-    sometimes misses its start-up deadline on a busy machine ("timed out during startup")."""
+def start_ray(ray_address: str | None, num_cpus: int | None, tries: int = 3) -> None:
+    """Joins `ray_address`, or starts a local Ray of its own ("local": never one that `ray start`
+    left running here); a local start is retried, as its GCS sometimes misses its start-up
+    deadline on a busy machine ("timed out during startup")."""
     for attempt in range(1 if ray_address else tries):
         try:
-            ray.init(address=ray_address, num_cpus=None if ray_address else num_cpus,
+            ray.init(address=ray_address or "local", num_cpus=None if ray_address else num_cpus,
                      include_dashboard=False, log_to_driver=False)
             return
         except Exception as e:  # Ray raises plain Exception / ConnectionError here

@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from cdreamer import report
 from cdreamer.records import read_records
-from cdreamer.run import Run, check
+from cdreamer.run import Run, RunError, check, start_ray
 from learner.config import PRESETS, Config, from_snapshot, load
 from replay_server.admission import ADMISSIONS
 from replay_server.sampling import SAMPLINGS
@@ -187,8 +187,10 @@ def main(argv: list[str] | None = None) -> None:
     except ValueError as e:
         p.exit(2, f"{p.prog}: error: {e}\n")
     print(f"{len(todo)} trials in {args.dir}", file=sys.stderr)
-    ray.init(address=args.ray_address, num_cpus=None if args.ray_address else args.num_cpus,
-             include_dashboard=False, log_to_driver=False)
+    try:
+        start_ray(args.ray_address, args.num_cpus)
+    except RunError as e:
+        p.exit(1, f"{p.prog}: error: {e}\n")
     try:
         outcome = sweep(args)
     finally:

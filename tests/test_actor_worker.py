@@ -13,7 +13,7 @@ DOORKEY, CROSSING = "MiniGrid-DoorKey-8x8-v0", "MiniGrid-SimpleCrossingS9N1-v0"
 
 @pytest.fixture(scope="module")
 def ray_local():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield
     ray.shutdown()
 

@@ -6,8 +6,10 @@ The smoke keeps what makes the presets paper scale: the full-size model, 64x64 p
 task of the sequence, the 100-step time limit. It cuts the budgets to 3000 env steps, and the
 batch to 2 x 50: a paper batch (16 x 50) update of this model takes 43 to 70 s on these 2
 shared cores (docs/bench/paper_presets.md), a 2 x 50 one 7 to 9 s. The pacing allows exactly
-one update (the second would need 3500 steps), and `run.max_lead` holds the actors back until
-it is done, so every run trains exactly once, whatever the machine's speed.
+one update, whatever the machine's speed: `run.max_lead` holds the actors at 2500 steps until it
+is done, and the second would need 4500 steps received, more than the 3000 of the schedule plus
+the most the actors can overshoot it (their last calls, 2 x 4 envs x 25 steps, and the episodes
+then still open, 2 x 4 x 100 steps: 1000).
 """
 
 import subprocess
@@ -42,9 +44,9 @@ COMMON = {"algo": "dreamerv2", "precision": "float32", "batch_size": 16, "batch_
           "behavior.slow_critic_every": 100, "behavior.slow_critic_mix": 1.0,
           "run.obs_mode": "pixels", "run.time_limit": 100, "replay.prefill": 10_000}
 
-TOTAL, PREFILL = 3000, 1000  # env steps of the smoke run; random acting before any update
-SMOKE = ["batch_size=2", "train_ratio=0.08",  # 2 x 50 rows per update: one per 1250 env steps
-         f"replay.prefill={PREFILL}", "run.max_lead=1250", f"eval.every={TOTAL}",
+TOTAL, PREFILL = 3000, 500  # env steps of the smoke run; random acting before any update
+SMOKE = ["batch_size=2", "train_ratio=0.05",  # 2 x 50 rows per update: one per 2000 env steps
+         f"replay.prefill={PREFILL}", "run.max_lead=2000", f"eval.every={TOTAL}",
          "eval.episodes=1", "learner.log_every=1", "learner.publish_every=1", "replay.fsync=false"]
 
 

@@ -1,9 +1,14 @@
-"""`cdreamer sweep` on a local Ray cluster started here (`ray start --head`, 2 CPUs)."""
+"""`cdreamer sweep` on a local Ray cluster started here (`ray start --head`, 2 CPUs).
+
+The head runs under `--block` and is stopped by ending that process, which stops only this
+cluster: `ray stop` would stop every Ray on the machine, a training run beside the tests included.
+"""
 
 import json
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -25,12 +30,20 @@ def free_port() -> int:
 
 @pytest.fixture
 def cluster():
-    port = free_port()
-    subprocess.run([RAY, "start", "--head", f"--port={port}", "--num-cpus=2",
-                    "--include-dashboard=false", "--disable-usage-stats"],
-                   check=True, capture_output=True, timeout=120)
-    yield f"127.0.0.1:{port}"
-    subprocess.run([RAY, "stop"], capture_output=True, timeout=120)
+    address = f"127.0.0.1:{free_port()}"
+    head = subprocess.Popen([RAY, "start", "--head", f"--port={address.split(':')[1]}",
+                             "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats",
+                             "--block"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while subprocess.run([RAY, "status", f"--address={address}"],
+                             capture_output=True).returncode != 0:
+            assert head.poll() is None and time.monotonic() < deadline, "the Ray head did not start"
+            time.sleep(1)
+        yield address
+    finally:
+        head.terminate()
+        head.wait(120)
 
 
 def sweep(directory, address, *extra):
