@@ -147,10 +147,12 @@ minihack8:
   eval: {every: 50000}
 
 # CPU scale for 2 cores: symbolic observations, the tiny model, small budgets. minigrid3-cpu
-# takes about 30 min per run here (7.4k updates of 4 x 16 at ~5/s); the smallest variant of each
-# task (random success in its own time limit: 8 % DoorKey-5x5, 20 % / 8 % the two crossings);
-# DreamerV3's loss details (zero-initialised reward and critic: DreamerV2's MSE heads made up
-# values the actor chased, greedy success fell below random); capacity = one task's steps.
+# takes about 35 min per run here (11k updates of 4 x 16 at ~5/s); the smallest variant of each
+# task (random success in its own time limit: 8 % DoorKey-5x5, 20 % / 8 % the two crossings).
+# DoorKey gets 50k steps: its reward is found after ~4.5k updates (36-40k steps at ratio 8), the
+# crossings' within 2.5k. DreamerV3's loss details (zero-initialised reward and critic: DreamerV2's
+# MSE heads made up values the actor chased, greedy success fell below random); capacity = one
+# crossing's steps, so FIFO ends holding Lava only.
 minigrid3-cpu:
   <<: *tiny
   algo: dreamerv3
@@ -162,9 +164,10 @@ minigrid3-cpu:
              slow_critic_every: 1, slow_critic_mix: 0.02, return_norm: true}
   train_ratio: 8.0
   run: {tasks: [MiniGrid-DoorKey-5x5-v0, MiniGrid-SimpleCrossingS5N1, MiniGrid-LavaCrossingS5N1],
-        steps_per_task: [20000], obs_mode: symbolic, envs_per_actor: 4, time_limit: 250}
+        steps_per_task: [50000, 20000, 20000], obs_mode: symbolic, envs_per_actor: 4,
+        time_limit: 250}
   replay: {capacity_steps: 20000, prefill: 1000, fsync: false}
-  eval: {every: 4000, episodes: 10}
+  eval: {every: 5000, episodes: 10}
 minihack4-cpu:
   <<: *tiny
   behavior: {actor_lr: 1.0e-4, critic_lr: 1.0e-4}
