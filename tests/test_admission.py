@@ -124,6 +124,20 @@ def test_coverage_keeps_diverse_episodes_over_near_duplicates(shape):
     assert len(distinct & set(fifo.entries)) < by_chance
 
 
+def test_coverage_under_keeps_the_first_task_as_its_priorities_are_fixed_on_arrival():
+    # Two equally spread tasks, one after the other, capacity one task. The first task's
+    # episodes are only ever scored against their own task; the second's early ones against the
+    # first, far away, so they outrank everything. Reservoir would keep half of each.
+    rng = np.random.default_rng(0)
+    n, dims = 300, 16
+    centres = rng.standard_normal((2, dims))
+    embeddings = [(centres[task] + 0.3 * rng.standard_normal(dims)).astype(np.float32)
+                  for task in (0, 1) for _ in range(n)]
+    index = offer_all(Coverage(10 * n, seed=0), [10] * 2 * n, [0] * n + [1] * n, embeddings)
+    first_share = step_share(index, tasks=2)[0]
+    assert first_share < 0.5 - 4 * np.sqrt(0.25 / n), first_share
+
+
 @pytest.mark.parametrize("name", sorted(ADMISSIONS))
 def test_a_restored_rule_continues_exactly_like_an_uninterrupted_one(name):
     rng = np.random.default_rng(6)
