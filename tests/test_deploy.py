@@ -112,8 +112,8 @@ def test_every_cdreamer_command_named_exists():
     assert named <= set(COMMANDS), named - set(COMMANDS)
 
 
-class _Parsed(Exception):
-    pass
+class _Parsed(BaseException):
+    """Raised by the patched `ray.init`; not an Exception, so no start-up retry handler takes it."""
 
 
 def test_every_sweep_invocation_is_accepted(monkeypatch):
