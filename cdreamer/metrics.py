@@ -6,6 +6,7 @@ mean return). With the run's phases (task, start, end) and t_f its last env step
     average performance  A  = mean_tau p_tau(t_f)
     forgetting           F  = mean_tau [p_tau(end of tau's last phase) - p_tau(t_f)]
                               (the last task's term is 0; negative = it improved later)
+    best in own phase       max of p_tau over the evaluations inside tau's first phase (start, end]
     forward transfer     FT = mean_tau (AUC_tau - AUC_ref_tau) / (1 - AUC_tau)        paper
                          FT = mean_tau (AUC_tau - AUC_ref_tau) / (1 - AUC_ref_tau)    Continual World
     AUC_tau = mean of p_tau over the evaluation points of tau's first phase [start, end];
@@ -99,6 +100,14 @@ def first_phases(run: RunCurves) -> dict[str, tuple[int, int]]:
     return out
 
 
+def own_phase_best(run: RunCurves, task: str) -> float:
+    """The best evaluation of `task` inside its first phase (start, end]; NaN if none."""
+    start, end = first_phases(run)[task]
+    steps, values = run.curves[task]
+    inside = (steps > start) & (steps <= end)
+    return float(values[inside].max()) if inside.any() else math.nan
+
+
 def run_metrics(run: RunCurves, refs: dict[str, list[RunCurves]] | None = None) -> dict:
     """Average performance, forgetting and (with single-task `refs` by task) forward transfer
     under both denominators, plus every per-task term."""
@@ -113,8 +122,8 @@ def run_metrics(run: RunCurves, refs: dict[str, list[RunCurves]] | None = None) 
     out = {"method": run.method, "seed": run.seed, "final_step": t_f,
            "average_performance": float(np.mean(list(final.values()))),
            "forgetting": float(np.mean(list(forgetting.values()))),
-           "per_task": {task: {"final": final[task], "forgetting": forgetting[task]}
-                        for task in run.tasks}}
+           "per_task": {task: {"own_phase_best": own_phase_best(run, task), "final": final[task],
+                               "forgetting": forgetting[task]} for task in run.tasks}}
     if refs is not None:
         out.update(forward_transfer(run, refs))
     return out

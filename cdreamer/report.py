@@ -21,6 +21,8 @@ from cdreamer.records import read_records
 
 SUMMARY_METRICS = ["average_performance", "forgetting", "forward_transfer_paper",
                    "forward_transfer_continual_world"]
+PER_TASK_METRICS = {"own_phase_best": "best in own phase", "final": "final",
+                    "forgetting": "forgetting"}
 
 
 def load_runs(run_dirs: list[Path], performance: str) -> tuple[list[tuple[Path, RunCurves]], list[dict]]:
@@ -61,7 +63,10 @@ def build(run_dirs: list[Path], ref_dirs: list[Path] = (), performance: str = "s
     for method, rows in per_run.items():
         summary = {m: summarize([r[m] for r in rows], reps, seed)
                    for m in SUMMARY_METRICS if all(m in r for r in rows)}
-        methods[method] = {"tasks": groups[method][0].tasks, "runs": rows, "summary": summary}
+        tasks = groups[method][0].tasks
+        per_task = {task: {m: summarize([r["per_task"][task][m] for r in rows], reps, seed)
+                           for m in PER_TASK_METRICS} for task in tasks}
+        methods[method] = {"tasks": tasks, "runs": rows, "summary": summary, "per_task": per_task}
     report = {"performance": performance, "bootstrap": {"reps": reps, "seed": seed},
               "forward_transfer_denominators": DENOMINATORS, "methods": methods,
               "references": {task: len(r) for task, r in refs.items()},
@@ -87,6 +92,8 @@ def blocks(report: dict, images: dict[str, list[Path]]) -> list[tuple]:
         out.append(("h2", f"{method} ({len(m['runs'])} runs)"))
         rows = [[plots.METRIC_LABELS[k], *_cell(s), str(s["n"])] for k, s in m["summary"].items()]
         out.append(("table", (["metric", "mean ± std", "IQM [CI]", "n"], rows)))
+        rows = [[task, *(_cell(s)[1] for s in m["per_task"][task].values())] for task in m["tasks"]]
+        out.append(("table", (["task (IQM [CI])", *PER_TASK_METRICS.values()], rows)))
         out += [("img", p) for p in images.get(method, [])]
     out.append(("h2", "All methods"))
     out += [("img", p) for p in images.get("", [])]

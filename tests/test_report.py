@@ -54,6 +54,13 @@ def test_metrics_match_hand_computed_values():
         ((auc_a - 0.2) / (1 - 0.2) + (auc_b - 0.5) / (1 - 0.5)) / 2)
 
 
+def test_best_in_own_phase_excludes_the_phase_start_and_later_phases():
+    m = run_metrics(curves_from_records(log({A: [0.0, 0.9, 0.5, 1.0, 1.0],
+                                             B: [0.3, 0.0, 0.95, 0.6, 0.8]})))
+    assert m["per_task"][A]["own_phase_best"] == 0.9  # not the 1.0s after its phase
+    assert m["per_task"][B]["own_phase_best"] == 0.8  # 0.95 came at step 100, before B trained
+
+
 def test_return_performance_and_reference_seeds_are_averaged():
     m = run_metrics(curves_from_records(log(RUN), "return"), refs())
     assert m["average_performance"] == pytest.approx((0.2 + 0.4) / 2)
@@ -155,6 +162,8 @@ def test_report_renders_every_section_and_skips_bad_run_dirs(tmp_path, capsys):
         assert f"{s['iqm']:.2f} [{s['ci'][0]:.2f}, {s['ci'][1]:.2f}]" in md
         finals = [r["average_performance"] for r in report["methods"][method]["runs"]]
         assert s["mean"] == pytest.approx(np.mean(finals))
+        best = report["methods"][method]["per_task"][A]["own_phase_best"]
+        assert best["n"] == 3 and f"| {A} | {best['iqm']:.2f} [{best['ci'][0]:.2f}," in md
     fifo = report["methods"]["fifo"]["summary"]["average_performance"]["mean"]
     assert fifo < report["methods"]["reservoir"]["summary"]["average_performance"]["mean"]
     pngs = sorted(p.name for p in out.glob("*.png"))
