@@ -173,7 +173,9 @@ def test_stop_kill_and_resume_count_every_env_step_once(tmp_path, log, start_ser
 def test_bad_config_and_unreachable_replay_server_are_one_clear_message(tmp_path):
     for args, message in [
         (["--set", "run.actors=0"], "run.actors: invalid value 0"),
-        (["--set", "run.tasks=[MiniGrid-Nope-v0]"], "run.tasks: 'MiniGrid-Nope-v0' cannot be made"),
+        (["--set", "run.tasks=[MiniGrid-Nope-v0]"], "run.steps_per_task: 3 values for 1 tasks"),
+        (["--set", "run.tasks=[MiniGrid-Nope-v0]", "run.steps_per_task=[1000]"],
+         "run.tasks: 'MiniGrid-Nope-v0' cannot be made"),
         (["--set", "replay.sampling=uncertainty"], "replay.sampling: uncertainty needs"),
         (["--replay-address", "127.0.0.1:9"], "replay server at 127.0.0.1:9 unreachable"),
     ]:
