@@ -100,10 +100,9 @@ def first_phases(run: RunCurves) -> dict[str, tuple[int, int]]:
     return out
 
 
-def own_phase_best(run: RunCurves, task: str) -> float:
-    """The best evaluation of `task` inside its first phase (start, end]; NaN if none."""
-    start, end = first_phases(run)[task]
-    steps, values = run.curves[task]
+def best_in(curve: tuple[np.ndarray, np.ndarray], start: int, end: int) -> float:
+    """The best evaluation in (start, end]: a phase's own, not the one before it began."""
+    steps, values = curve
     inside = (steps > start) & (steps <= end)
     return float(values[inside].max()) if inside.any() else math.nan
 
@@ -116,13 +115,14 @@ def run_metrics(run: RunCurves, refs: dict[str, list[RunCurves]] | None = None) 
     if missing:
         raise IncompleteRun(f"no evaluation at the final step {t_f} for {missing}")
     last_end = {task: end for task, _, end in run.phases}
+    first = first_phases(run)
     final = {task: value_at(run.curves[task], t_f) for task in run.tasks}
     forgetting = {task: value_at(run.curves[task], last_end[task]) - final[task]
                   for task in run.tasks}
     out = {"method": run.method, "seed": run.seed, "final_step": t_f,
            "average_performance": float(np.mean(list(final.values()))),
            "forgetting": float(np.mean(list(forgetting.values()))),
-           "per_task": {task: {"own_phase_best": own_phase_best(run, task), "final": final[task],
+           "per_task": {task: {"own_phase_best": best_in(run.curves[task], *first[task]), "final": final[task],
                                "forgetting": forgetting[task]} for task in run.tasks}}
     if refs is not None:
         out.update(forward_transfer(run, refs))

@@ -5,6 +5,7 @@ import pytest
 import ray
 
 from actors.worker import RemoteEnvWorker
+from cdreamer.run import start_ray
 from learner.agent import Agent
 from learner.config import load
 
@@ -13,7 +14,7 @@ DOORKEY, CROSSING = "MiniGrid-DoorKey-8x8-v0", "MiniGrid-SimpleCrossingS9N1-v0"
 
 @pytest.fixture(scope="module")
 def ray_local():
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    start_ray(None, num_cpus=2)
     yield
     ray.shutdown()
 

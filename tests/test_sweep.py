@@ -30,8 +30,9 @@ def free_port() -> int:
 
 @pytest.fixture
 def cluster():
-    address = f"127.0.0.1:{free_port()}"
-    head = subprocess.Popen([RAY, "start", "--head", f"--port={address.split(':')[1]}",
+    port = free_port()
+    address = f"127.0.0.1:{port}"
+    head = subprocess.Popen([RAY, "start", "--head", f"--port={port}",
                              "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats",
                              "--block"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
