@@ -9,6 +9,7 @@ COMMANDS = {
     "report": ("cdreamer.report:main", "metrics, curves and plots of many runs, by method"),
     "sweep": ("cdreamer.sweep:main", "every (variant, seed) as a trial on a Ray cluster, then the report"),
     "retention": ("cdreamer.retention:main", "replay composition per admission rule over a task sequence"),
+    "probe": ("cdreamer.probe:main", "each run's world-model losses on every task of its sequence"),
     "replay-server": ("replay_server.cli:main", "run the standalone replay server"),
     "learner": ("learner.cli:main", "train the Dreamer learner from a replay server"),
 }

@@ -1,6 +1,7 @@
 """`cdreamer train` / `cdreamer resume` end to end: real Ray (2 CPUs), a real replay server
 process, the real learner, two actor workers and the evaluator on a short CPU preset."""
 
+import json
 import os
 import signal
 import subprocess
@@ -113,9 +114,16 @@ def test_a_run_trains_evaluates_switches_tasks_and_survives_a_dead_actor(tmp_pat
     assert status[2]["pid"] != victim
     assert status[-1]["env_step"] >= 3 * STEPS
     assert not alive(status[0]["replay_pid"])  # the replay server was stopped
-    assert list((run_dir / "checkpoints").glob("learner-*.pt"))
     assert list((run_dir / "tb").glob("events.out.tfevents.*"))
     assert (run_dir / "config.yaml").exists()
+
+    newest = sorted((run_dir / "checkpoints").glob("learner-*.pt"))[-1]  # the learner's own format
+    probe = subprocess.run([sys.executable, "-m", "cdreamer", "probe", str(run_dir), "--episodes",
+                            "1", "--out", str(tmp_path / "probe.json")], capture_output=True, text=True)
+    assert probe.returncode == 0, probe.stderr
+    rows = json.loads((tmp_path / "probe.json").read_text())
+    assert [r["task"] for r in rows] == TASKS
+    assert all(r["updates"] == int(newest.stem.split("-")[1]) for r in rows)
 
 
 def test_stop_kill_and_resume_count_every_env_step_once(tmp_path, log, start_server):

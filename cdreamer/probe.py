@@ -1,0 +1,126 @@
+"""`cdreamer probe RUN_DIR... [--episodes N] [--out FILE]`: how well each run's world model
+still predicts each task of its sequence.
+
+Every run's newest checkpoint is scored on the same episodes: N per task, uniform random
+actions, fixed env seeds (none a training or evaluation seed), so the figures compare models,
+not data; the table gives each loss also as a multiple of the lowest any probed run reached on
+that task. A replay rule that drops a task's episodes shows here as that task's losses rising,
+whether or not its greedy success has fallen yet.
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+from actors.envs import collect, make_env, sequence_spec
+from learner.agent import Agent
+from learner.config import Config, from_snapshot
+
+PROBE_SEED_OFFSET = 2 * 10**6  # beside the evaluator's 10**6 offset: never a seed of either
+LOSSES = ("recon_loss", "reward_loss", "cont_loss", "kl")
+
+
+def probe_episodes(config: Config, action_dim: int, episodes: int, seed: int
+                   ) -> dict[str, list[dict[str, np.ndarray]]]:
+    """{task: [episode fields [T, ...]]}, random actions, for each task of the run's sequence."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for task in dict.fromkeys(config.run.tasks):
+        env = make_env(task, config.run.obs_mode, config.run.time_limit, action_dim=action_dim)
+        out[task] = [collect(env, lambda _: int(rng.integers(action_dim)),
+                             seed=PROBE_SEED_OFFSET + seed * 1000 + i) for i in range(episodes)]
+        env.close()
+    return out
+
+
+def world_model_losses(agent: Agent, episodes: list[dict[str, np.ndarray]]) -> dict[str, float]:
+    """The world model's losses (each a per-step mean), averaged over whole episodes (B=1)."""
+    totals = dict.fromkeys(LOSSES, 0.0)
+    with torch.no_grad():
+        for episode in episodes:
+            batch = {k: torch.as_tensor(v)[None] for k, v in episode.items() if k != "is_last"}
+            _, metrics, _ = agent.world_model.loss(batch)
+            for k in LOSSES:
+                totals[k] += float(metrics.get(k, 0.0)) / len(episodes)
+    return totals
+
+
+def load_run(run_dir: Path) -> tuple[Config, Path]:
+    """(the run's config, its newest checkpoint); ValueError naming RUN_DIR otherwise."""
+    if not (run_dir / "config.yaml").exists():
+        raise ValueError(f"RUN_DIR: {run_dir} holds no run (no config.yaml)")
+    checkpoints = sorted((run_dir / "checkpoints").glob("learner-*.pt"))
+    if not checkpoints:
+        raise ValueError(f"RUN_DIR: {run_dir} has no checkpoint yet (checkpoints/learner-*.pt)")
+    return from_snapshot(yaml.safe_load((run_dir / "config.yaml").read_text())), checkpoints[-1]
+
+
+def probe(run_dirs: list[Path], episodes: int = 10, seed: int = 0) -> list[dict]:
+    """One row per (run, task): {run, method, seed, updates, task, *LOSSES}. The runs must
+    share the first run's tasks, observations and model."""
+    runs = [(d, *load_run(d)) for d in run_dirs]
+    first = runs[0][1]
+    for run_dir, config, _ in runs[1:]:
+        for key in ("run.tasks", "run.obs_mode", "model"):
+            mine, theirs = _get(config, key), _get(first, key)
+            if mine != theirs:
+                raise ValueError(f"RUN_DIR: {run_dir}'s {key} ({mine}) differs from {runs[0][0]}'s "
+                                 f"({theirs}); probe runs of one sequence and model together")
+    torch.manual_seed(seed)
+    shape, dtype, action_dim = sequence_spec(list(first.run.tasks), first.run.obs_mode)
+    data = probe_episodes(first, action_dim, episodes, seed)
+    rows = []
+    for run_dir, config, checkpoint in runs:
+        agent = Agent(shape, dtype, action_dim, config).eval()
+        state = torch.load(checkpoint, map_location="cpu", weights_only=False)["agent"]
+        agent.load_state_dict(state)
+        for task, task_episodes in data.items():
+            rows.append({"run": str(run_dir), "method": config.method or "", "seed": config.seed,
+                         "updates": int(state["updates"]), "task": task,
+                         **world_model_losses(agent, task_episodes)})
+    return rows
+
+
+def _get(config: Config, dotted: str):
+    for part in dotted.split("."):
+        config = config[part]
+    return config.to_dict() if isinstance(config, Config) else config
+
+
+def table(rows: list[dict]) -> str:
+    """Markdown: one line per (run, task), each loss also as a multiple of the lowest on that
+    task across the rows."""
+    lowest = {(r["task"], k): min(o[k] for o in rows if o["task"] == r["task"])
+              for r in rows for k in LOSSES}
+    lines = ["| run | updates | task | " + " | ".join(LOSSES) + " |",
+             "|---|---|---|" + "---|" * len(LOSSES)]
+    for r in rows:
+        cells = [f"{r[k]:.3g} ({r[k] / lowest[r['task'], k]:.1f}x)" if lowest[r["task"], k] > 0
+                 else f"{r[k]:.3g}" for k in LOSSES]
+        lines.append(f"| {r['run']} | {r['updates']} | {r['task']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="cdreamer probe", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN_DIR")
+    parser.add_argument("--episodes", type=int, default=10, help="random episodes per task")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("probe.json"), help="rows as JSON")
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error(f"--episodes: must be at least 1, got {args.episodes}")
+    torch.set_num_threads(1)
+    try:
+        rows = probe(args.run_dirs, args.episodes, args.seed)
+    except ValueError as e:
+        sys.exit(f"cdreamer probe: {e}")
+    args.out.write_text(json.dumps(rows, indent=1))
+    print(table(rows))
+    print(f"\nwrote {args.out}")

@@ -1,0 +1,111 @@
+"""`cdreamer probe`: a world model trained on one task scores better on that task than one
+trained on the other, on the same random-action episodes; bad run dirs are one clear error."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import torch
+import yaml
+
+from actors.envs import sequence_spec
+from cdreamer.probe import probe_episodes
+from learner.agent import Agent
+from learner.config import load
+
+TASKS = ["MiniGrid-DoorKey-5x5-v0", "MiniGrid-LavaCrossingS5N1"]
+UPDATES = 150
+B, T = 4, 16
+
+
+def config():
+    return load(["minigrid3-cpu"], [f"run.tasks={json.dumps(TASKS)}", "run.steps_per_task=[1000]",
+                                    "run.time_limit=40"])
+
+
+def windows(episodes, rng):
+    """A [B, T] batch of windows from random-action episodes (all at least T steps long)."""
+    rows = []
+    for _ in range(B):
+        episode = episodes[rng.integers(len(episodes))]
+        start = rng.integers(len(episode["reward"]) - T + 1)
+        rows.append({k: v[start:start + T] for k, v in episode.items() if k != "is_last"})
+    return {k: torch.as_tensor(np.stack([r[k] for r in rows])) for k in rows[0]}
+
+
+def trained_run(tmp_path, name, episodes, cfg, spec):
+    """A run dir whose checkpoint is an agent whose world model took UPDATES steps on
+    `episodes` alone (the probe reads nothing else)."""
+    torch.manual_seed(0)
+    agent = Agent(*spec, cfg)
+    optimizer = agent.optimizers["world_model"]
+    rng = np.random.default_rng(0)
+    for _ in range(UPDATES):
+        loss, _, _ = agent.world_model.loss(windows(episodes, rng))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    agent.updates.fill_(UPDATES)
+    run_dir = tmp_path / name
+    (run_dir / "checkpoints").mkdir(parents=True)
+    (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict()))
+    torch.save({"agent": agent.state_dict()}, run_dir / "checkpoints" / f"learner-{UPDATES:09d}.pt")
+    return run_dir
+
+
+def cdreamer_probe(*args):
+    return subprocess.run([sys.executable, "-m", "cdreamer", "probe", *map(str, args)],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_each_model_predicts_the_task_it_was_trained_on_best(tmp_path):
+    cfg = config()
+    spec = sequence_spec(TASKS, cfg.run.obs_mode)
+    data = probe_episodes(cfg, spec[2], episodes=6, seed=1)  # not the probe's own seed-0 episodes
+    data = {task: [e for e in eps if len(e["reward"]) >= T] for task, eps in data.items()}
+    runs = {task: trained_run(tmp_path, f"on-{i}", data[task], cfg, spec)
+            for i, task in enumerate(TASKS)}
+    out = tmp_path / "probe.json"
+    done = cdreamer_probe(*runs.values(), "--episodes", 3, "--out", out)
+    assert done.returncode == 0, done.stderr
+    rows = json.loads(out.read_text())
+    assert {(r["run"], r["task"]) for r in rows} == {(str(d), t) for d in runs.values() for t in TASKS}
+    assert all(r["updates"] == UPDATES for r in rows)
+    recon = {(r["run"], r["task"]): r["recon_loss"] for r in rows}
+    for task, other in (TASKS, TASKS[::-1]):
+        assert recon[str(runs[task]), task] < recon[str(runs[other]), task], recon
+    assert "| run | updates | task |" in done.stdout  # the table, with each loss's multiple
+
+    again = cdreamer_probe(*runs.values(), "--episodes", 3, "--out", tmp_path / "again.json")
+    assert json.loads((tmp_path / "again.json").read_text()) == rows  # seeded: same figures
+
+
+def test_bad_run_dirs_are_one_clear_error(tmp_path):
+    cfg = config()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    done = cdreamer_probe(empty)
+    assert done.returncode != 0 and "RUN_DIR" in done.stderr and "no config.yaml" in done.stderr
+    assert "Traceback" not in done.stderr
+
+    no_checkpoint = tmp_path / "fresh"
+    no_checkpoint.mkdir()
+    (no_checkpoint / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict()))
+    done = cdreamer_probe(no_checkpoint)
+    assert done.returncode != 0 and "no checkpoint yet" in done.stderr
+
+    (no_checkpoint / "checkpoints").mkdir()
+    (no_checkpoint / "checkpoints" / "learner-000000001.pt").write_bytes(b"")  # never read:
+    other = tmp_path / "other"  # the sequences differ, which is checked first
+    (other / "checkpoints").mkdir(parents=True)
+    (other / "checkpoints" / "learner-000000001.pt").write_bytes(b"")
+    other_cfg = load(["minigrid3-cpu"], ['run.tasks=["MiniGrid-DoorKey-5x5-v0"]',
+                                         "run.steps_per_task=[1000]"])
+    (other / "config.yaml").write_text(yaml.safe_dump(other_cfg.to_dict()))
+    done = cdreamer_probe(no_checkpoint, other)
+    assert done.returncode != 0 and "run.tasks" in done.stderr and "differs" in done.stderr
+
+    done = cdreamer_probe(no_checkpoint, "--episodes", 0)
+    assert done.returncode != 0 and "--episodes" in done.stderr
+    assert not (tmp_path / "probe.json").exists()
