@@ -78,6 +78,7 @@ def test_each_model_predicts_the_task_it_was_trained_on_best(tmp_path):
     assert "| run | updates | task |" in done.stdout  # the table, with each loss's multiple
 
     again = cdreamer_probe(*runs.values(), "--episodes", 3, "--out", tmp_path / "again.json")
+    assert again.returncode == 0, again.stderr
     assert json.loads((tmp_path / "again.json").read_text()) == rows  # seeded: same figures
 
 
