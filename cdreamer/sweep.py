@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from cdreamer import report
 from cdreamer.records import read_records
-from cdreamer.run import Run, RunError, check, start_ray
+from cdreamer.run import Run, RunError, check, start_ray, trial_bundles
 from learner.config import PRESETS, Config, from_snapshot, load
 from replay_server.admission import ADMISSIONS
 from replay_server.sampling import SAMPLINGS
@@ -92,12 +92,6 @@ def finished(run_dir: Path) -> bool:
     return path.exists() and any(r.get("event") == "finished" for r in read_records(path))
 
 
-def bundles(config: Config) -> list[dict]:
-    run = config.run
-    learner = {"CPU": run.learner_cpus, **({"GPU": run.learner_gpus} if run.learner_gpus else {})}
-    return [learner] + [{"CPU": run.actor_cpus}] * run.actors if run.actor_cpus else [learner]
-
-
 @ray.remote(num_cpus=0, max_retries=0)
 def run_trial(run_dir: str, config: dict) -> str:
     """One full run in the caller's placement group; resumes its run dir when it has one."""
@@ -128,7 +122,7 @@ def sweep(args) -> dict[str, str]:
     pending = {}
 
     def submit(run_dir, config, attempt):
-        group = placement_group(bundles(config), strategy="STRICT_PACK")  # one node: loopback
+        group = placement_group(trial_bundles(config), strategy="STRICT_PACK")  # one node: loopback
         ref = run_trial.options(scheduling_strategy=PlacementGroupSchedulingStrategy(
             group, placement_group_capture_child_tasks=True)).remote(str(run_dir), config.to_dict())
         pending[ref] = (run_dir, config, attempt, group)
