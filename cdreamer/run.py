@@ -128,13 +128,13 @@ class Run:
         task = self.schedule.phases[self.phase][0]
         self.workers = [RemoteEnvWorker.options(
             num_cpus=run.actor_cpus, max_restarts=-1, max_task_retries=0,
-            scheduling_strategy=_bundle(1 + i if run.actor_cpus else -1)).remote(
+            scheduling_strategy=bundle_strategy(1 + i if run.actor_cpus else -1)).remote(
                 task, config, address, num_envs=run.envs_per_actor, obs_mode=run.obs_mode,
                 time_limit=run.time_limit, action_dim=self.action_dim, seed=cfg.seed * 100 + i,
                 token=token, score_episodes=cfg.replay.sampling == "uncertainty")
             for i in range(run.actors)]
         # In the sweep trial's bundle for it, or on this node (checkpoints go to the run dir).
-        here = _bundle(0) or NodeAffinitySchedulingStrategy(
+        here = bundle_strategy(0) or NodeAffinitySchedulingStrategy(
             ray.get_runtime_context().get_node_id(), soft=False)
         self.learner = RemoteLearner.options(
             num_cpus=run.learner_cpus, num_gpus=run.learner_gpus, scheduling_strategy=here).remote(
@@ -346,7 +346,7 @@ class Run:
 
 def trial_bundles(config: Config) -> list[dict]:
     """A sweep trial's placement-group bundles: 0 the learner's, 1 + i worker i's (none when
-    workers ask for no CPU). Each actor is put in its own bundle (`_bundle`): left to choose,
+    workers ask for no CPU). Each actor is put in its own bundle (`bundle_strategy`): left to choose,
     Ray may pack both 0.5-CPU workers into the learner's 1-CPU bundle, and the learner then
     waits forever for a bundle it fits in."""
     run = config.run
@@ -354,7 +354,7 @@ def trial_bundles(config: Config) -> list[dict]:
     return [learner] + [{"CPU": run.actor_cpus}] * run.actors if run.actor_cpus else [learner]
 
 
-def _bundle(index: int) -> PlacementGroupSchedulingStrategy | None:
+def bundle_strategy(index: int) -> PlacementGroupSchedulingStrategy | None:
     """Bundle `index` (-1: any) of the placement group this run is in; None outside one."""
     group = ray.util.get_current_placement_group()
     return None if group is None else PlacementGroupSchedulingStrategy(

@@ -12,8 +12,13 @@ import time
 from pathlib import Path
 
 import pytest
+import ray
+from ray.util.placement_group import placement_group
+from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
 
+from cdreamer.run import bundle_strategy, start_ray, trial_bundles
 from cdreamer.sweep import parse_seeds, variant_overrides
+from learner.config import load
 
 RAY = str(Path(sys.executable).with_name("ray"))
 TRIAL = ["run.tasks=[MiniGrid-Empty-5x5-v0]", "run.steps_per_task=[300]", "run.actors=1",
@@ -84,3 +89,38 @@ def test_seeds_and_variants_are_checked():
         ["p2e"], ["method=p2e+reservoir+recent", "replay.admission=reservoir", "replay.sampling=recent"])
     with pytest.raises(ValueError, match="'lifo' in 'lifo' is not an admission"):
         variant_overrides("lifo")
+
+
+@ray.remote
+class _Holder:
+    def ready(self) -> bool:
+        return True
+
+
+@ray.remote(num_cpus=0)
+def _place_like_a_run(cpus: list[float]) -> None:
+    """Creates the actors in Run.start's order (workers, then the learner), each the size of
+    its bundle, and waits until all are placed."""
+    workers = [_Holder.options(num_cpus=c, scheduling_strategy=bundle_strategy(1 + i)).remote()
+               for i, c in enumerate(cpus[1:])]
+    learner = _Holder.options(num_cpus=cpus[0], scheduling_strategy=bundle_strategy(0)).remote()
+    ray.get([a.ready.remote() for a in [*workers, learner]], timeout=60)
+
+
+def test_the_learner_and_each_worker_take_their_own_bundle():
+    """Left to choose, Ray may pack both 0.5-CPU workers into the learner's 1-CPU bundle, and
+    the learner then never starts (it happened in a real sweep)."""
+    config = load(["minigrid3-cpu"])
+    bundles = trial_bundles(config)
+    assert [b["CPU"] for b in bundles] == [1.0, 0.5, 0.5]
+    start_ray(None, num_cpus=2)
+    try:
+        group = placement_group(bundles, strategy="STRICT_PACK")
+        ray.get(group.ready(), timeout=60)
+        ray.get(_place_like_a_run.options(scheduling_strategy=PlacementGroupSchedulingStrategy(
+            group, placement_group_capture_child_tasks=True)).remote([b["CPU"] for b in bundles]))
+        free = ray.available_resources()
+        assert all(free.get(f"CPU_group_{i}_{group.id.hex()}", 0.0) == 0.0
+                   for i in range(len(bundles))), free
+    finally:
+        ray.shutdown()
