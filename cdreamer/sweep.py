@@ -21,7 +21,7 @@ from pathlib import Path
 
 import ray
 import yaml
-from ray.util.placement_group import placement_group, remove_placement_group
+from ray.util.placement_group import placement_group, placement_group_table, remove_placement_group
 from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
 from tqdm import tqdm
 
@@ -34,6 +34,7 @@ from replay_server.sampling import SAMPLINGS
 
 log = logging.getLogger("cdreamer.sweep")
 RETRIES = 1
+STOP_FILE = "STOP"  # written into a running trial's run dir to stop it
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -94,16 +95,17 @@ def finished(run_dir: Path) -> bool:
 
 @ray.remote(num_cpus=0, max_retries=0)
 def run_trial(run_dir: str, config: dict) -> str:
-    """One full run in the caller's placement group; resumes its run dir when it has one."""
+    """One full run in the caller's placement group; resumes its run dir when it has one.
+    It stops (cleanly, between steps) once `RUN_DIR/STOP` exists: the sweep was interrupted."""
     run_dir = Path(run_dir)
     run = Run.open(run_dir) if (run_dir / "metrics.jsonl").exists() else \
         Run.create(from_snapshot(config), run_dir)
     event = "failed"
     try:
         run.start()
-        run.drive(progress=False)
+        run.drive(should_stop=(run_dir / STOP_FILE).exists, progress=False)
         event = "finished" if run.done else "stopped"
-    except KeyboardInterrupt:  # ray.cancel: the sweep was interrupted
+    except KeyboardInterrupt:  # ray.cancel of a trial that was only just starting
         event = "stopped"
         raise
     finally:
@@ -128,17 +130,31 @@ def sweep(args) -> dict[str, str]:
         pending[ref] = (run_dir, config, attempt, group)
 
     for run_dir, config in todo:
+        (run_dir / STOP_FILE).unlink(missing_ok=True)  # left by an interrupted sweep
         submit(run_dir, config, 0)
     with tqdm(total=len(todo), unit="trial", disable=not args.progress) as bar:
         bar.set_postfix_str(f"{len(outcome)} skipped")
         try:
             _collect(pending, outcome, submit, bar)
-        except KeyboardInterrupt:  # stop every trial cleanly: each leaves a resumable run dir
-            for ref in pending:
-                ray.cancel(ref)
-            ray.wait(list(pending), num_returns=len(pending), timeout=300)
+        except KeyboardInterrupt:
+            _stop(pending)
             raise
     return outcome
+
+
+def _stop(pending: dict) -> None:
+    """Stops every trial cleanly, each leaving a resumable run dir: a running one (its placement
+    group is created) through its STOP file, so it ends between steps and returns; a queued one
+    by cancelling it before it starts. Waits for the running ones to return."""
+    running = []
+    for ref, (run_dir, _, _, group) in pending.items():
+        if placement_group_table(group)["state"] == "CREATED":
+            run_dir.mkdir(parents=True, exist_ok=True)
+            (run_dir / STOP_FILE).touch()
+            running.append(ref)
+        else:
+            ray.cancel(ref)
+    ray.wait(running, num_returns=len(running), timeout=300)
 
 
 def _collect(pending: dict, outcome: dict, submit, bar) -> None:
@@ -187,6 +203,9 @@ def main(argv: list[str] | None = None) -> None:
         p.exit(1, f"{p.prog}: error: {e}\n")
     try:
         outcome = sweep(args)
+    except KeyboardInterrupt:
+        p.exit(130, f"{p.prog}: interrupted; every trial stopped and resumes when the same "
+                    "command runs again\n")
     finally:
         ray.shutdown()
     runs = [Path(d) for d in outcome if "single-task" not in Path(d).parts]

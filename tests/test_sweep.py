@@ -5,6 +5,7 @@ cluster: `ray stop` would stop every Ray on the machine, a training run beside t
 """
 
 import json
+import signal
 import socket
 import subprocess
 import sys
@@ -78,6 +79,25 @@ def test_two_trials_complete_a_rerun_skips_them_and_a_failing_trial_is_retried_o
     assert failing.returncode != 0
     assert "retrying it once" in failing.stderr and "failed trials:" in failing.stderr
     assert "IndexError" in failing.stderr or "index out of range" in failing.stderr
+
+
+def test_ctrl_c_stops_every_trial_cleanly(cluster, tmp_path):
+    long_trial = [*TRIAL, "run.steps_per_task=[100000]"]
+    proc = subprocess.Popen([sys.executable, "-m", "cdreamer", "sweep", "--preset", "minigrid3-cpu",
+                             "--variants", "fifo", "--ray-address", cluster, "--dir", str(tmp_path),
+                             "--no-progress", "--seeds", "0", "--set", *long_trial],
+                            stderr=subprocess.PIPE, text=True)
+    metrics = tmp_path / "fifo" / "seed0" / "metrics.jsonl"
+    deadline = time.monotonic() + 300
+    while not (metrics.exists() and '"train"' in metrics.read_text()):  # the learner is training
+        assert proc.poll() is None and time.monotonic() < deadline, "the trial did not start"
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    stderr = proc.communicate(timeout=300)[1]
+    assert proc.returncode == 130, stderr
+    assert "interrupted; every trial stopped" in stderr and "Traceback" not in stderr
+    records = [json.loads(line) for line in metrics.read_text().splitlines()]
+    assert records[-1]["kind"] == "status" and records[-1]["event"] == "stopped"  # before the exit
 
 
 def test_seeds_and_variants_are_checked():
