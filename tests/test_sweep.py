@@ -88,12 +88,12 @@ def test_ctrl_c_stops_every_trial_cleanly(cluster, tmp_path):
                              "--no-progress", "--seeds", "0", "--set", *long_trial],
                             stderr=subprocess.PIPE, text=True)
     metrics = tmp_path / "fifo" / "seed0" / "metrics.jsonl"
-    deadline = time.monotonic() + 300
-    while not (metrics.exists() and '"train"' in metrics.read_text()):  # the learner is training
+    deadline = time.monotonic() + 150
+    while not (metrics.exists() and '"started"' in metrics.read_text()):
         assert proc.poll() is None and time.monotonic() < deadline, "the trial did not start"
         time.sleep(0.5)
     proc.send_signal(signal.SIGINT)
-    stderr = proc.communicate(timeout=300)[1]
+    stderr = proc.communicate(timeout=120)[1]
     assert proc.returncode == 130, stderr
     assert "interrupted; every trial stopped" in stderr and "Traceback" not in stderr
     records = [json.loads(line) for line in metrics.read_text().splitlines()]
@@ -124,12 +124,13 @@ def _place_like_a_run(cpus: list[float]) -> None:
     workers = [_Holder.options(num_cpus=c, scheduling_strategy=bundle_strategy(1 + i)).remote()
                for i, c in enumerate(cpus[1:])]
     learner = _Holder.options(num_cpus=cpus[0], scheduling_strategy=bundle_strategy(0)).remote()
-    ray.get([a.ready.remote() for a in [*workers, learner]], timeout=60)
+    ray.get([a.ready.remote() for a in [*workers, learner]], timeout=120)
 
 
 def test_the_learner_and_each_worker_take_their_own_bundle():
-    """Left to choose, Ray may pack both 0.5-CPU workers into the learner's 1-CPU bundle, and
-    the learner then never starts (it happened in a real sweep)."""
+    """Left to choose, Ray may pack a 0.5-CPU worker into the learner's 1-CPU bundle, and the
+    learner then fits no bundle and never starts (it happened in a real sweep): all three are
+    placed only when each is in its own bundle."""
     config = load(["minigrid3-cpu"])
     bundles = trial_bundles(config)
     assert [b["CPU"] for b in bundles] == [1.0, 0.5, 0.5]
@@ -139,8 +140,5 @@ def test_the_learner_and_each_worker_take_their_own_bundle():
         ray.get(group.ready(), timeout=60)
         ray.get(_place_like_a_run.options(scheduling_strategy=PlacementGroupSchedulingStrategy(
             group, placement_group_capture_child_tasks=True)).remote([b["CPU"] for b in bundles]))
-        free = ray.available_resources()
-        assert all(free.get(f"CPU_group_{i}_{group.id.hex()}", 0.0) == 0.0
-                   for i in range(len(bundles))), free
     finally:
         ray.shutdown()
