@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 
 from actors.envs import collect, make_env, sequence_spec
 from learner.agent import Agent
-from learner.config import Config, from_snapshot
+from cdreamer.run import run_config
+from learner.config import Config
 
 PROBE_SEED_OFFSET = 2 * 10**6  # beside the evaluator's 10**6 offset: never a seed of either
 LOSSES = ("recon_loss", "reward_loss", "cont_loss", "kl")
@@ -57,7 +57,7 @@ def load_run(run_dir: Path) -> tuple[Config, Path]:
     checkpoints = sorted((run_dir / "checkpoints").glob("learner-*.pt"))
     if not checkpoints:
         raise ValueError(f"RUN_DIR: {run_dir} has no checkpoint yet (checkpoints/learner-*.pt)")
-    return from_snapshot(yaml.safe_load((run_dir / "config.yaml").read_text())), checkpoints[-1]
+    return run_config(run_dir), checkpoints[-1]
 
 
 def probe(run_dirs: list[Path], episodes: int = 10, seed: int = 0) -> list[dict]:

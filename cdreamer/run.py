@@ -111,7 +111,7 @@ class Run:
         run_dir = Path(run_dir)
         if not (run_dir / "config.yaml").exists() or not (run_dir / "metrics.jsonl").exists():
             raise ValueError(f"RUN_DIR: {run_dir} holds no run (no config.yaml and metrics.jsonl)")
-        return cls(run_dir, from_snapshot(yaml.safe_load((run_dir / "config.yaml").read_text())))
+        return cls(run_dir, run_config(run_dir))
 
     # ----- start and stop
 
@@ -342,6 +342,11 @@ class Run:
         success = " ".join(f"{s:.2f}" for s in self.latest_success.values())
         return (f"task {task} | updates {self.status.get('updates', 0)} ({rate:.1f}/s) "
                 f"| success [{success}]")
+
+
+def run_config(run_dir: Path) -> Config:
+    """The config snapshot a run dir holds (config.yaml), merged onto the defaults."""
+    return from_snapshot(yaml.safe_load((Path(run_dir) / "config.yaml").read_text()))
 
 
 def trial_bundles(config: Config) -> list[dict]:
