@@ -129,7 +129,9 @@ def test_a_run_trains_evaluates_switches_tasks_and_survives_a_dead_actor(tmp_pat
 def test_stop_kill_and_resume_count_every_env_step_once(tmp_path, log, start_server):
     run_dir = tmp_path / "run"
     proc = train(run_dir, log)
-    wait_for(run_dir, evaluated(STEPS), proc)
+    # The learner's first train record can come after the first evaluation on a fast machine.
+    wait_for(run_dir, lambda rs: evaluated(STEPS)(rs) and any(r["kind"] == "train" for r in rs),
+             proc)
     proc.send_signal(signal.SIGTERM)  # a clean stop
     assert proc.wait(120) == 0, output(log)
     assert f"cdreamer resume {run_dir}" in output(log)
