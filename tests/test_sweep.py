@@ -89,9 +89,8 @@ def test_ctrl_c_stops_every_trial_cleanly(cluster, tmp_path):
                             stderr=subprocess.PIPE, text=True)
     metrics = tmp_path / "fifo" / "seed0" / "metrics.jsonl"
     deadline = time.monotonic() + 150
-    # Once the learner trains: stopping a run before its first episode reaches the replay
-    # server waits for the learner's connect timeout (see the issue note).
-    while not (metrics.exists() and '"train"' in metrics.read_text()):
+    # As early as a run can be stopped: its learner is still waiting for the first episode.
+    while not (metrics.exists() and '"started"' in metrics.read_text()):
         assert proc.poll() is None and time.monotonic() < deadline, "the trial did not start"
         time.sleep(0.5)
     proc.send_signal(signal.SIGINT)
