@@ -89,7 +89,8 @@ def blocks(report: dict, images: dict[str, list[Path]]) -> list[tuple]:
                  "divided by 1 - AUC_ref. Mean ± std over runs; IQM [95 % stratified-bootstrap CI, "
                  f"{report['bootstrap']['reps']} resamples, seed {report['bootstrap']['seed']}].")]
     for method, m in report["methods"].items():
-        out.append(("h2", f"{method} ({len(m['runs'])} runs)"))
+        n = len(m["runs"])
+        out.append(("h2", f"{method} ({n} run{'s' if n != 1 else ''})"))
         rows = [[plots.METRIC_LABELS[k], *_cell(s), str(s["n"])] for k, s in m["summary"].items()]
         out.append(("table", (["metric", "mean ± std", "IQM [CI]", "n"], rows)))
         rows = [[task, *(_cell(s)[1] for s in m["per_task"][task].values())] for task in m["tasks"]]
