@@ -17,8 +17,8 @@ import numpy as np
 import torch
 
 from actors.envs import collect, make_env, sequence_spec
-from learner.agent import Agent
 from cdreamer.run import run_config
+from learner.agent import Agent
 from learner.config import Config
 
 PROBE_SEED_OFFSET = 2 * 10**6  # beside the evaluator's 10**6 offset: never a seed of either
