@@ -16,6 +16,7 @@ trial is retried once (resuming its run dir), then reported.
 
 import argparse
 import logging
+import signal
 import sys
 from pathlib import Path
 
@@ -201,6 +202,9 @@ def main(argv: list[str] | None = None) -> None:
         start_ray(args.ray_address, args.num_cpus)
     except RunError as e:
         p.exit(1, f"{p.prog}: error: {e}\n")
+    # After Ray's start, which installs its own: SIGTERM (`kill`, a scheduler's stop, and the
+    # only way to stop a sweep run in the background, whose SIGINT is ignored) acts as Ctrl-C.
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         outcome = sweep(args)
     except KeyboardInterrupt:

@@ -81,7 +81,8 @@ def test_two_trials_complete_a_rerun_skips_them_and_a_failing_trial_is_retried_o
     assert "IndexError" in failing.stderr or "index out of range" in failing.stderr
 
 
-def test_ctrl_c_stops_every_trial_cleanly(cluster, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_ctrl_c_or_sigterm_stops_every_trial_cleanly(cluster, tmp_path, sig):
     long_trial = [*TRIAL, "run.steps_per_task=[100000]"]
     proc = subprocess.Popen([sys.executable, "-m", "cdreamer", "sweep", "--preset", "minigrid3-cpu",
                              "--variants", "fifo", "--ray-address", cluster, "--dir", str(tmp_path),
@@ -93,7 +94,7 @@ def test_ctrl_c_stops_every_trial_cleanly(cluster, tmp_path):
     while not (metrics.exists() and '"started"' in metrics.read_text()):
         assert proc.poll() is None and time.monotonic() < deadline, "the trial did not start"
         time.sleep(0.5)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     stderr = proc.communicate(timeout=120)[1]
     assert proc.returncode == 130, stderr
     assert "interrupted; every trial stopped" in stderr and "Traceback" not in stderr
