@@ -147,12 +147,15 @@ minihack8:
   eval: {every: 50000}
 
 # CPU scale for 2 cores: symbolic observations, the tiny model, small budgets. minigrid3-cpu
-# takes about 35 min per run here (11k updates of 4 x 16 at ~5/s); the smallest variant of each
-# task (random success in its own time limit: 8 % DoorKey-5x5, 20 % / 8 % the two crossings).
-# DoorKey gets 50k steps: its reward is found after ~4.5k updates (36-40k steps at ratio 8), the
-# crossings' within 2.5k. DreamerV3's loss details (zero-initialised reward and critic: DreamerV2's
-# MSE heads made up values the actor chased, greedy success fell below random); capacity = one
-# crossing's steps, so FIFO ends holding Lava only.
+# takes 12-40 min per run on 2 cores (15k updates of 4 x 16 at 5-12/s); the smallest variant of
+# each task (random success in its own time limit: 8 % DoorKey-5x5, 20 % / 8 % the two crossings).
+# DoorKey gets 50k steps: its reward is found after ~4.5k updates (36-40k steps at ratio 8); the
+# crossings 35k each (in 20k a reservoir buffer held too little of them to learn them in their
+# phase). Entropy 3e-3 as in the authors' Minigrid runs (1e-3 left the actor at 0.3-0.4 nats
+# after DoorKey: SimpleCrossing stayed at 0.5-0.8 in its phase). DreamerV3's loss details
+# (zero-initialised reward and critic: DreamerV2's MSE heads made up values the actor chased,
+# greedy success fell below random); capacity 20k, below one crossing's steps, so FIFO holds
+# no DoorKey data for the last 50k steps.
 minigrid3-cpu:
   <<: *tiny
   algo: dreamerv3
@@ -160,11 +163,11 @@ minigrid3-cpu:
   model: {deter: 128, units: 128, layers: 2, cnn_depth: 8, embed: 128, grid_embed: 8,
           stoch: 16, classes: 16, act: silu, unimix: 0.01}
   world_model: {kl_free: 1.0, lr: 3.0e-4, eps: 1.0e-8, clip: 1000.0}
-  behavior: {discount: 0.99, actor_lr: 1.0e-4, critic_lr: 1.0e-4, entropy: 1.0e-3,
+  behavior: {discount: 0.99, actor_lr: 1.0e-4, critic_lr: 1.0e-4, entropy: 3.0e-3,
              slow_critic_every: 1, slow_critic_mix: 0.02, return_norm: true}
   train_ratio: 8.0
   run: {tasks: [MiniGrid-DoorKey-5x5-v0, MiniGrid-SimpleCrossingS5N1, MiniGrid-LavaCrossingS5N1],
-        steps_per_task: [50000, 20000, 20000], obs_mode: symbolic, envs_per_actor: 4,
+        steps_per_task: [50000, 35000, 35000], obs_mode: symbolic, envs_per_actor: 4,
         time_limit: 250}
   replay: {capacity_steps: 20000, prefill: 1000, fsync: false}
   eval: {every: 5000, episodes: 10}
