@@ -90,7 +90,7 @@ def blocks(report: dict, images: dict[str, list[Path]]) -> list[tuple]:
                  f"{report['bootstrap']['reps']} resamples, seed {report['bootstrap']['seed']}].")]
     for method, m in report["methods"].items():
         n = len(m["runs"])
-        out.append(("h2", f"{method} ({n} run{'s' if n != 1 else ''})"))
+        out.append(("h2", f"{method} ({_count(n, 'run')})"))
         rows = [[plots.METRIC_LABELS[k], *_cell(s), str(s["n"])] for k, s in m["summary"].items()]
         out.append(("table", (["metric", "mean ± std", "IQM [CI]", "n"], rows)))
         rows = [[task, *(_cell(s)[1] for s in m["per_task"][task].values())] for task in m["tasks"]]
@@ -182,5 +182,9 @@ def main(argv: list[str] | None = None) -> None:
     write(report, groups, args.out)
     for s in report["skipped"]:
         print(f"skipped {s['run_dir']}: {s['reason']}", file=sys.stderr)
-    print(f"wrote {args.out / 'report.md'} ({len(groups)} methods, "
-          f"{sum(len(g) for g in groups.values())} runs)", file=sys.stderr)
+    print(f"wrote {args.out / 'report.md'} ({_count(len(groups), 'method')}, "
+          f"{_count(sum(len(g) for g in groups.values()), 'run')})", file=sys.stderr)
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"

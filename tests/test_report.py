@@ -175,10 +175,11 @@ def test_report_renders_every_section_and_skips_bad_run_dirs(tmp_path, capsys):
     assert "skipped" in capsys.readouterr().err
 
 
-def test_report_without_refs_has_no_forward_transfer(tmp_path):
+def test_report_without_refs_has_no_forward_transfer(tmp_path, capsys):
     run = write_run(tmp_path / "a", log(RUN))
     report, groups = build([run])
     assert set(report["methods"]["m"]["summary"]) == {"average_performance", "forgetting"}
     main([str(run), "--out", str(tmp_path / "report"), "--reps", "50"])
     md = (tmp_path / "report" / "report.md").read_text()
     assert "## m (1 run)" in md and "forward transfer" not in md
+    assert "(1 method, 1 run)" in capsys.readouterr().err
