@@ -152,7 +152,7 @@ minihack8:
 # DoorKey gets 50k steps: its reward is found after ~4.5k updates (36-40k steps at ratio 8); the
 # crossings 35k each (in 20k a reservoir buffer held too little of them to learn them in their
 # phase). Entropy 3e-3 as in the authors' Minigrid runs (1e-3 left the actor at 0.3-0.4 nats
-# after DoorKey: SimpleCrossing stayed at 0.5-0.8 in its phase). DreamerV3's loss details
+# after DoorKey: SimpleCrossing stayed at 0.4-0.8 in its phase). DreamerV3's loss details
 # (zero-initialised reward and critic: DreamerV2's MSE heads made up values the actor chased,
 # greedy success fell below random); capacity 20k, below one crossing's steps, so FIFO holds
 # no DoorKey data for the last 50k steps.
