@@ -74,6 +74,10 @@ def build(run_dirs: list[Path], ref_dirs: list[Path] = (), performance: str = "s
     return report, dict(groups)
 
 
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def _cell(s: dict) -> tuple[str, str]:
     if s["n"] == 0:
         return "undefined", "undefined"
@@ -89,8 +93,7 @@ def blocks(report: dict, images: dict[str, list[Path]]) -> list[tuple]:
                  "divided by 1 - AUC_ref. Mean ± std over runs; IQM [95 % stratified-bootstrap CI, "
                  f"{report['bootstrap']['reps']} resamples, seed {report['bootstrap']['seed']}].")]
     for method, m in report["methods"].items():
-        n = len(m["runs"])
-        out.append(("h2", f"{method} ({_count(n, 'run')})"))
+        out.append(("h2", f"{method} ({_count(len(m['runs']), 'run')})"))
         rows = [[plots.METRIC_LABELS[k], *_cell(s), str(s["n"])] for k, s in m["summary"].items()]
         out.append(("table", (["metric", "mean ± std", "IQM [CI]", "n"], rows)))
         rows = [[task, *(_cell(s)[1] for s in m["per_task"][task].values())] for task in m["tasks"]]
@@ -185,6 +188,3 @@ def main(argv: list[str] | None = None) -> None:
     print(f"wrote {args.out / 'report.md'} ({_count(len(groups), 'method')}, "
           f"{_count(sum(len(g) for g in groups.values()), 'run')})", file=sys.stderr)
 
-
-def _count(n: int, noun: str) -> str:
-    return f"{n} {noun}{'' if n == 1 else 's'}"
