@@ -187,4 +187,3 @@ def main(argv: list[str] | None = None) -> None:
         print(f"skipped {s['run_dir']}: {s['reason']}", file=sys.stderr)
     print(f"wrote {args.out / 'report.md'} ({_count(len(groups), 'method')}, "
           f"{_count(sum(len(g) for g in groups.values()), 'run')})", file=sys.stderr)
-
