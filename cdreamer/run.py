@@ -299,7 +299,9 @@ class Run:
     def _submit_runs(self) -> None:
         cfg = self.config
         learned = cfg.replay.prefill + self.status.get("replayed_steps", 0) / cfg.train_ratio
-        limit = min(self.schedule.total_steps, learned + cfg.run.max_lead)
+        # Not past the current phase's end: the driver switches task before more runs start,
+        # so a phase overshoots by at most one run per worker and the episodes then unfinished.
+        limit = min(self.schedule.phases[self.phase][2], learned + cfg.run.max_lead)
         if self.pending_eval:  # do not pass the next evaluation point while one runs
             limit = min(limit, self.next_eval)
         busy = set(self.runs.values())

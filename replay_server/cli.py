@@ -3,6 +3,7 @@
 import argparse
 import logging
 import os
+import select
 import signal
 import sys
 import threading
@@ -68,9 +69,7 @@ def _flag(message: str) -> str:
 def main(argv: list[str] | None = None) -> None:
     parser = build_parser()
     args = parser.parse_args(argv)
-    stop = threading.Event()  # set up first: a SIGTERM during start-up still stops cleanly
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = StopSignal()  # set up first: a SIGTERM during start-up still stops cleanly
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if bool(args.tls_cert) != bool(args.tls_key):
@@ -108,14 +107,38 @@ def main(argv: list[str] | None = None) -> None:
     log.info("stopped cleanly")
 
 
-def _watch_parent(parent: int, stop: threading.Event) -> None:
+class StopSignal:
+    """Set by SIGTERM, SIGINT or `set()` from any thread; `wait` wakes as soon as it is.
+
+    Not a threading.Event set by a signal handler: Python runs handlers in the main thread
+    between bytecodes, so one that takes the event's lock can deadlock against a main thread
+    inside `Event.wait`, and a signal the kernel hands to one of gRPC's threads reaches Python
+    only when the main thread next wakes (up to a status interval later). The C-level handler
+    writes to the wakeup fd from whichever thread takes the signal, and that wakes `select`."""
+
+    def __init__(self):
+        self._read, self._write = os.pipe()
+        os.set_blocking(self._write, False)
+        signal.set_wakeup_fd(self._write)
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: None)
+
+    def set(self) -> None:
+        os.write(self._write, b"\0")
+
+    def wait(self, timeout: float) -> bool:
+        """True once set (the pipe is never drained), after at most `timeout` seconds."""
+        return bool(select.select([self._read], [], [], timeout)[0])
+
+
+def _watch_parent(parent: int, stop: StopSignal) -> None:
     while not stop.wait(1.0):
         if os.getppid() != parent:  # re-parented: the owner is gone
             log.warning("the process that started this server (pid %d) exited", parent)
             stop.set()
 
 
-def _report_until(stop: threading.Event, buffer: ReplayBuffer, interval: float) -> None:
+def _report_until(stop: StopSignal, buffer: ReplayBuffer, interval: float) -> None:
     """Logs a status line every `interval` seconds until `stop` is set."""
     last, then = buffer.info(), time.monotonic()
     while not stop.wait(interval):

@@ -1,5 +1,7 @@
 """Running the server: CLI validation, health, reflection, shutdown, status lines, rate limiting."""
 
+import ctypes
+import os
 import signal
 import subprocess
 import sys
@@ -73,6 +75,24 @@ def test_cdreamer_runs_the_server_and_stubs_are_current(tmp_path):
     check = subprocess.run([sys.executable, str(ROOT / "scripts" / "gen_protos.py"), "--check"],
                            capture_output=True, text=True)
     assert check.returncode == 0, check.stderr
+
+
+def test_sigterm_stops_the_server_whichever_thread_the_kernel_hands_it_to(tmp_path):
+    """A process-directed signal may land on one of gRPC's threads; Python runs its handler only
+    when the main thread next wakes, so a main thread asleep for a whole status interval (60 s)
+    would not notice. Each thread but the main one gets the signal here in turn."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    proc = subprocess.Popen([sys.executable, "-m", "replay_server", "--port", "0", "--data-dir",
+                             str(tmp_path), "--capacity-steps", "10"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_listening(proc)
+        thread = max(int(t) for t in os.listdir(f"/proc/{proc.pid}/task"))  # never the main one
+        assert thread != proc.pid and libc.tgkill(proc.pid, thread, signal.SIGTERM) == 0
+        assert proc.wait(10) == 0
+        assert "stopped cleanly" in proc.stderr.read()
+    finally:
+        proc.kill()
 
 
 def test_health_and_reflection(start_server):

@@ -77,8 +77,15 @@ def test_a_run_trains_evaluates_switches_tasks_and_survives_a_dead_actor(tmp_pat
     wait_for(run_dir, lambda rs: any(r["kind"] == "actors" and all(r["pid"]) for r in rs), proc)
     server_pid = records(run_dir, "status")[0]["replay_pid"]
     assert b"s3cret" not in open(f"/proc/{server_pid}/cmdline", "rb").read()  # not shown by ps
-    victim = next(r for r in records(run_dir, "actors") if all(r["pid"]))["pid"][0]
+    victim, other = next(r for r in records(run_dir, "actors") if all(r["pid"]))["pid"]
+    # Ray takes seconds to notice the death and restart the worker, longer than the rest of this
+    # short run may take; with the other worker paused no steps are taken until it is back.
+    os.kill(other, signal.SIGSTOP)
     os.kill(victim, signal.SIGKILL)  # Ray restarts the worker; the run goes on
+    try:
+        wait_for(run_dir, lambda rs: any(r.get("event") == "worker_restarted" for r in rs), proc)
+    finally:
+        os.kill(other, signal.SIGCONT)
     assert proc.wait(240) == 0, output(log)
     assert "Traceback" not in output(log)
 
@@ -102,7 +109,8 @@ def test_a_run_trains_evaluates_switches_tasks_and_survives_a_dead_actor(tmp_pat
     assert sum(r["episodes"] for r in collect) >= 3 * STEPS // 40  # each at most 40 steps
     phases = records(run_dir, "phase")
     assert [(p["task"], p["phase"]) for p in phases] == [(TASKS[1], 1), (TASKS[2], 2)]
-    assert all(STEPS * p["phase"] <= p["env_step"] < STEPS * p["phase"] + 200 for p in phases)
+    overshoot = 2 * 4 * (10 + 40)  # workers x envs x (chunk_steps + time_limit)
+    assert all(STEPS * p["phase"] <= p["env_step"] < STEPS * p["phase"] + overshoot for p in phases)
     actors = records(run_dir, "actors")
     assert not any(actors[0]["version"])  # random prefill acting before the first weights
     assert min(actors[-1]["version"]) > max(actors[-2]["version"]) > 0  # newer weights taken
