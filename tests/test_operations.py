@@ -80,8 +80,8 @@ def test_cdreamer_runs_the_server_and_stubs_are_current(tmp_path):
 def test_sigterm_stops_the_server_whichever_thread_the_kernel_hands_it_to(tmp_path):
     """A process-directed signal may land on one of gRPC's threads; Python runs its handler only
     when the main thread next wakes, so a main thread asleep for a whole status interval (60 s)
-    would not notice. Each thread but the main one gets the signal here in turn."""
-    libc = ctypes.CDLL(None, use_errno=True)
+    would not notice. Here a thread other than the main one gets it."""
+    libc = ctypes.CDLL(None)
     proc = subprocess.Popen([sys.executable, "-m", "replay_server", "--port", "0", "--data-dir",
                              str(tmp_path), "--capacity-steps", "10"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
