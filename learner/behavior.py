@@ -2,7 +2,8 @@
 
 Imagined trajectories: states s_0..s_H [H+1, N, ...] from N start states (every valid
 posterior of the batch); action[t] is taken in s_t; reward[t] and cont[t] belong to arriving
-at s_t (index 0 unused, as in maths.lambda_return).
+at s_t. The returns ignore index 0 (maths.lambda_return); cont[0], the start's own
+discount * (1 - is_terminal), enters the loss weights.
 """
 
 import copy
@@ -54,7 +55,9 @@ class ActorCritic(nn.Module):
             cont[0] = discount * start_cont
             value = self.slow_critic(feat)
             returns = lambda_return(reward, cont, value, self.cfg.lam)  # [H, N]
-            weight = torch.cumprod(torch.cat([torch.ones_like(cont[:1]), cont[1:horizon]]), 0)
+            # weight[t]: discount^t times the chance that s_0..s_t are all non-terminal
+            # (DreamerV3's); a terminal start state gets weight 0 throughout.
+            weight = torch.cumprod(cont[:horizon], 0) / discount
             advantage = returns - value[:-1]
             if self.cfg.return_norm:
                 first = not bool(self.return_range.any())

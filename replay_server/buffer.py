@@ -23,7 +23,8 @@ import numpy as np
 
 from replay_server.admission import ADMISSIONS
 from replay_server.embedding import EpisodeEmbedder
-from replay_server.errors import DeadlineExceeded, FailedPrecondition, InvalidArgument, Unavailable
+from replay_server.errors import (DeadlineExceeded, FailedPrecondition, InvalidArgument,
+                                   ResourceExhausted, Unavailable)
 from replay_server.index import Entry, Index
 from replay_server.rate_limiter import RateLimiter
 from replay_server.sampling import SAMPLINGS, Catalog, start_positions
@@ -124,11 +125,11 @@ class ReplayBuffer:
         snapshot, records, seq = self.dir.load()
         for state in ([snapshot] if snapshot else []) + records:
             self._apply(state)
-        self.admission.rebuild(self.index)
         for entry in list(self.index.entries.values()):
             if not episode_file_ok(self.dir.episode_path(entry.id), self._layout(entry.steps)):
                 log.warning("episode %d: file missing or incomplete, dropped", entry.id)
                 self.index.remove(entry.id)
+        self.admission.rebuild(self.index)  # after the drops: a dropped id must not be a victim
         self.dir.drop_unreferenced(set(self.index.entries))
         if snapshot or records:
             log.info("restored %d episodes (%d steps) from %s", len(self.index),
@@ -206,8 +207,8 @@ class ReplayBuffer:
     # ----- sample
 
     def sample(self, batch_size: int, length: int, rng: np.random.Generator,
-               deadline: float | None = None, is_active: Callable[[], bool] = lambda: True
-               ) -> "SampledRows":
+               deadline: float | None = None, is_active: Callable[[], bool] = lambda: True,
+               max_sequence_bytes: int | None = None) -> "SampledRows":
         """Chooses one batch's sequences; read them with the returned `SampledRows`."""
         if batch_size <= 0:
             raise InvalidArgument(f"batch_size: must be positive, got {batch_size}")
@@ -216,7 +217,9 @@ class ReplayBuffer:
         with self.lock:
             if self.closing:
                 raise Unavailable("the server is shutting down")
+            self._check_fits(length, max_sequence_bytes)
             self._wait_until_allowed(deadline, is_active)
+            self._check_fits(length, max_sequence_bytes)  # a wait on an empty buffer had no signature
             catalog, draw = self._draw()
             positions = draw(rng, batch_size)
             ids, steps = catalog.ids[positions], catalog.steps[positions]
@@ -226,6 +229,11 @@ class ReplayBuffer:
         starts = start_positions(rng, steps, length)
         layouts = [self._layout(int(n)) for n in steps]
         return SampledRows(self.signature, length, fds, layouts, starts.tolist(), steps.tolist())
+
+    def _check_fits(self, length: int, max_bytes: int | None) -> None:
+        if max_bytes is not None and (size := self.sequence_bytes(length)) > max_bytes:
+            raise ResourceExhausted(f"sequence_length: one sequence of {length} steps is "
+                                    f"{size} bytes, over the {max_bytes}-byte message limit")
 
     def _wait_until_allowed(self, deadline, is_active) -> None:
         if not self.limiter.enabled and not self.index.entries:

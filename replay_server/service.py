@@ -14,7 +14,7 @@ from grpc_reflection.v1alpha import reflection
 
 from replay_server import wire
 from replay_server.buffer import ReplayBuffer, SampledRows
-from replay_server.errors import InvalidArgument, ReplayError, ResourceExhausted
+from replay_server.errors import InvalidArgument, ReplayError
 from replay_server.proto import replay_pb2, replay_pb2_grpc
 from replay_server.tensors import to_array
 
@@ -67,15 +67,10 @@ class ReplayServicer(replay_pb2_grpc.ReplayServiceServicer):
         rng = np.random.default_rng([self._seed, next(self._streams)])
         batches = range(request.num_batches) if request.num_batches else itertools.count()
         for batch_index in batches:
-            row_bytes = self.buffer.sequence_bytes(request.sequence_length)
-            if row_bytes > limit:
-                raise ResourceExhausted(
-                    f"sequence_length: one sequence of {request.sequence_length} steps is "
-                    f"{row_bytes} bytes, over the {limit}-byte message limit")
             deadline = _deadline(request.timeout_seconds, context)
             rows = self.buffer.sample(request.batch_size, request.sequence_length, rng,
-                                      deadline, context.is_active)
-            try:  # measured again: a sampler that waited on an empty buffer had no signature
+                                      deadline, context.is_active, max_sequence_bytes=limit)
+            try:
                 row_bytes = self.buffer.sequence_bytes(request.sequence_length)
                 yield from _chunks(rows, batch_index, limit, row_bytes)
             finally:

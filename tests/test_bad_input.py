@@ -1,5 +1,8 @@
 """Every kind of bad request gets a status naming the field and leaves the store unchanged."""
 
+import threading
+import time
+
 import grpc
 import numpy as np
 import pytest
@@ -123,6 +126,30 @@ def test_sampling_an_empty_buffer_is_a_failed_precondition(start_server):
         list(stub.SampleSequences(replay_pb2.SampleSequencesRequest(batch_size=1, sequence_length=1)))
     assert error.value.code() == grpc.StatusCode.FAILED_PRECONDITION
     assert "empty" in error.value.details()
+
+
+def test_a_sequence_over_the_limit_is_refused_after_waiting_for_the_first_episode(start_server):
+    server = start_server("--min-steps", "10", capacity=1000)
+    stub = replay_pb2_grpc.ReplayServiceStub(grpc.insecure_channel(server.address))
+    request = replay_pb2.SampleSequencesRequest(batch_size=1, sequence_length=100_000,
+                                                num_batches=1, timeout_seconds=20)
+    errors = []
+
+    def sample():
+        try:
+            list(stub.SampleSequences(request))
+        except grpc.RpcError as e:
+            errors.append(e)
+
+    thread = threading.Thread(target=sample)
+    thread.start()
+    time.sleep(0.5)  # waiting on the empty buffer, whose signature is not known yet
+    with server.client() as client:
+        client.insert([make_episode(10)])
+        thread.join(30)
+        assert errors and errors[0].code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert "sequence_length" in errors[0].details()
+        assert client.info()["steps_sampled"] == 0
 
 
 def test_a_message_over_the_limit_is_resource_exhausted(seeded_server):

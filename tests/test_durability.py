@@ -6,6 +6,7 @@ import time
 
 import grpc
 import numpy as np
+import pytest
 
 from tests.conftest import make_episode
 
@@ -97,3 +98,23 @@ def test_reservoir_after_kill_and_restart_continues_like_an_uninterrupted_run(st
     insert(resumed, range(40, 80))
     with straight.client() as a, resumed.client() as b:
         assert a.info(group_by="tag")["episodes_by_group"] == b.info(group_by="tag")["episodes_by_group"]
+
+
+@pytest.mark.parametrize("admission", ["reservoir", "coverage"])
+def test_an_episode_dropped_at_restart_is_never_chosen_for_eviction(start_server, admission):
+    server = start_server("--admission", admission, capacity=40)
+    with server.client() as client:
+        client.insert([make_episode(10, np.random.default_rng(i)) for i in range(4)])
+    server.proc.send_signal(signal.SIGKILL)
+    server.proc.wait()
+    for episode in sorted((server.data_dir / "episodes").iterdir()):
+        episode.write_bytes(episode.read_bytes()[:200])  # every stored file truncated
+    restarted = start_server(*server.flags, data_dir=server.data_dir)
+    with restarted.client() as client:
+        assert client.info()["num_episodes"] == 0
+        for i in range(12):  # 120 steps through a 40-step buffer: every insert evicts
+            client.insert([make_episode(10, np.random.default_rng(10 + i))])
+        info = client.info()
+        assert info["num_episodes"] == 4 and info["num_steps"] == 40
+        for batch in client.sample(4, 10, num_batches=3):
+            assert batch["valid"].all()

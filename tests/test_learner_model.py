@@ -406,6 +406,21 @@ def test_actor_critic_zero_reward(algo):
     assert all(p.grad is None for p in ac.slow_critic.parameters())
 
 
+@pytest.mark.parametrize("algo", ALGOS)
+def test_imagination_from_terminal_start_states_is_not_trained_on(algo):
+    agent = make_agent("vector", algo)
+    wm, ac = agent.world_model, agent.task_behavior
+    with torch.no_grad():
+        _, _, post = wm.loss(make_batch())
+    start = {k: v.flatten(0, 1) for k, v in post.items()}
+    one = lambda feat, actions: torch.ones(feat.shape[:2])
+    n = start["deter"].shape[0]
+    actor_loss, critic_loss, _ = ac.loss(wm, start, torch.zeros(n), one)
+    assert actor_loss == 0 and critic_loss == 0
+    actor_loss, critic_loss, _ = ac.loss(wm, start, torch.ones(n), one)
+    assert actor_loss != 0 and critic_loss != 0
+
+
 def _params(module):
     return [p.detach().clone() for p in module.parameters()]
 
