@@ -71,6 +71,19 @@ class BufferConfig:
             if not ok:
                 raise ValueError(f"{name}: invalid value {getattr(self, name)!r}"
                                  + _CHOICES.get(name, ""))
+        if self.signature is not None:
+            if VALID_FIELD in self.signature:
+                raise ValueError(f"field: the name {VALID_FIELD!r} is reserved for the padding "
+                                 "mask of sampled batches")
+            for name, option in self.fields_read().items():
+                if name not in self.signature:
+                    raise ValueError(f"{option}: field {name!r} is not in the signature "
+                                     f"{sorted(self.signature)}")
+
+    def fields_read(self) -> dict[str, str]:
+        """{field: the option naming it} for the fields admission and sampling read."""
+        return {**({self.coverage_field: "coverage_field"} if self.admission == "coverage" else {}),
+                **({self.reward_field: "reward_field"} if self.sampling == "reward" else {})}
 
     def selector(self):
         options = {"recent": {"fraction": self.recent_fraction},
@@ -78,6 +91,7 @@ class BufferConfig:
         return SAMPLINGS[self.sampling](**options.get(self.sampling, {}))
 
 
+_READERS = {"coverage_field": "coverage admission embeds", "reward_field": "reward sampling sums"}
 _CHOICES = {"admission": f"; choose from {sorted(ADMISSIONS)}",
             "sampling": f"; choose from {sorted(SAMPLINGS)}",
             "min_steps": "; must be between 0 and capacity_steps"}
@@ -141,7 +155,7 @@ class ReplayBuffer:
         if record.get("signature") is not None:
             restored = signature_from_json(record["signature"])
             if self.signature is not None and restored != self.signature:
-                raise ValueError(f"signature: the flags' fields differ from the data dir's "
+                raise ValueError(f"field: the signature differs from the data dir's "
                                  f"{signature_json(restored)}")
             self.signature = restored
         for data in record.get("entries", []):
@@ -159,14 +173,16 @@ class ReplayBuffer:
             raise Unavailable("the server is shutting down and takes no new inserts")
         return InsertStream(self)
 
+    def _check_fields_read(self, signature: Signature) -> None:
+        for name, option in self.config.fields_read().items():
+            if name not in signature:
+                raise InvalidArgument(f"fields: {_READERS[option]} field {name!r} "
+                                      f"(--{option.replace('_', '-')}), which the episodes lack")
+
     def _embedder(self, signature: Signature) -> EpisodeEmbedder | None:
         if self.config.admission != "coverage":
             return None
-        name = self.config.coverage_field
-        if name not in signature:
-            raise InvalidArgument(f"fields: coverage admission embeds field {name!r} "
-                                  f"(--coverage-field), which the episodes lack")
-        return _embedder(signature[name].shape, self.config.seed)
+        return _embedder(signature[self.config.coverage_field].shape, self.config.seed)
 
     def _commit(self, staged: list[StagedEpisode], signature: Signature) -> int:
         with self.lock:
@@ -377,6 +393,7 @@ class InsertStream:
                                      if config.sampling == "uncertainty" else "")
                                   + f", got {score}")
         signature = self.signature or signature_of(fields)
+        self.buffer._check_fields_read(signature)
         embedder = self.buffer._embedder(signature)
         reward = fields.get(config.reward_field)
         entry = Entry(id=-1, steps=steps, metadata=dict(metadata), score=float(score),

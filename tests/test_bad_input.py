@@ -128,6 +128,24 @@ def test_sampling_an_empty_buffer_is_a_failed_precondition(start_server):
     assert "empty" in error.value.details()
 
 
+@pytest.mark.parametrize("flags,missing,option", [
+    (("--sampling", "reward"), "reward", "--reward-field"),
+    (("--admission", "coverage", "--coverage-field", "image"), "image", "--coverage-field"),
+])
+def test_an_episode_without_the_field_a_rule_reads_is_refused(start_server, flags, missing,
+                                                              option):
+    server = start_server(*flags, capacity=1000)
+    with server.client() as client:
+        before = stored(client)
+        episode = make_episode(10)
+        episode.pop("reward")
+        with pytest.raises(grpc.RpcError) as error:
+            client.insert([episode])
+        assert error.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert option in error.value.details() and repr(missing) in error.value.details()
+        assert stored(client) == before
+
+
 def test_a_sequence_over_the_limit_is_refused_after_waiting_for_the_first_episode(start_server):
     server = start_server("--min-steps", "10", capacity=1000)
     stub = replay_pb2_grpc.ReplayServiceStub(grpc.insecure_channel(server.address))

@@ -39,6 +39,11 @@ def run_cli(*args, timeout=60):
     (["--capacity-steps", "100", "--port", "70000"], "--port"),
     (["--capacity-steps", "100", "--field", "obs:uint9:3"], "obs:uint9:3"),
     (["--capacity-steps", "100", "--tls-cert", "c.pem"], "--tls-key"),
+    (["--capacity-steps", "100", "--field", "valid:bool:"], "--field"),
+    (["--capacity-steps", "100", "--field", "obs:uint8:3", "--admission", "coverage",
+      "--coverage-field", "image"], "--coverage-field"),
+    (["--capacity-steps", "100", "--field", "obs:uint8:3", "--sampling", "reward"],
+     "--reward-field"),
 ])
 def test_bad_flags_get_one_clear_message(tmp_path, args, names):
     result = run_cli("--port", "0", "--data-dir", str(tmp_path / "d"), *args)
