@@ -66,6 +66,9 @@ def check(config: Config) -> TaskSchedule:
         value = config.replay[key.split(".")[1]]
         if value not in names:
             raise ValueError(f"{key}: {value!r} unknown; choose from {sorted(names)}")
+    if config.device.startswith("cuda") and not config.run.learner_gpus:
+        raise ValueError(f"device: {config.device} needs run.learner_gpus > 0, or Ray places "
+                         "the learner where it sees no GPU")
     if config.replay.sampling == "uncertainty" and not config.plan2explore.enabled:
         raise ValueError("replay.sampling: uncertainty needs Plan2Explore's scores "
                          "(add the p2e preset or plan2explore.enabled=true)")

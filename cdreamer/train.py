@@ -30,7 +30,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-cpus", type=int, help="CPUs of a locally started Ray (default: all)")
     p.add_argument("--no-progress", dest="progress", action="store_false",
                    help="no progress bar (logs only)")
-    p.add_argument("--log-level", default="WARNING")
+    p.add_argument("--log-level", default="WARNING", type=str.upper,
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"])
 
 
 def train_parser() -> argparse.ArgumentParser:

@@ -22,7 +22,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--token", help="the replay server's bearer token")
     p.add_argument("--connect-timeout", type=float, default=30.0,
                    help="seconds to wait for the replay server and its first episodes")
-    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--log-level", default="INFO", type=str.upper,
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     args = p.parse_args(argv)
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")

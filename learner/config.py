@@ -4,6 +4,7 @@
     config.behavior.horizon  # 10
 """
 
+import re
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
@@ -106,16 +107,32 @@ def from_snapshot(snapshot: Mapping, overrides: Iterable[str] = (), path: Path =
     return validate(Config(data))
 
 
+# Keys that must be > 0; counts and sizes, and the `%` divisors of the update loop.
+POSITIVE = (
+    "batch_size", "train_ratio", "behavior.horizon", "behavior.slow_critic_every",
+    "learner.publish_every", "learner.checkpoint_every", "learner.log_every",
+    "replay.capacity_steps", "eval.every", "eval.episodes", "run.learner_cpus",
+    *(f"run.{k}" for k in ("cycles", "time_limit", "actors", "envs_per_actor", "chunk_steps",
+                            "max_lead")),
+    *(f"model.{k}" for k in ("deter", "stoch", "classes", "units", "layers", "cnn_depth",
+                              "embed", "grid_embed", "grid_values")),
+)
+
+
+def _get(config: Config, key: str):
+    for part in key.split("."):
+        config = config[part]
+    return config
+
+
 def validate(config: Config) -> Config:
     checks = {
         "algo": config.algo in ("dreamerv2", "dreamerv3"),
         "precision": config.precision in ("float32", "bf16"),
-        "batch_size": config.batch_size > 0,
+        "device": re.fullmatch(r"cpu|cuda(:\d+)?", config.device) is not None,
         "batch_length": config.batch_length > 1,
-        "train_ratio": config.train_ratio > 0,
         "model.act": config.model.act in ("elu", "silu"),
         "model.unimix": 0 <= config.model.unimix < 1,
-        "behavior.horizon": config.behavior.horizon > 0,
         "behavior.discount": 0 < config.behavior.discount <= 1,
         "behavior.lam": 0 <= config.behavior.lam <= 1,
         "behavior.slow_critic_mix": 0 < config.behavior.slow_critic_mix <= 1,
@@ -124,21 +141,11 @@ def validate(config: Config) -> Config:
         "run.steps_per_task": all(isinstance(s, int) and s > 0 for s in config.run.steps_per_task),
         "run.obs_mode": config.run.obs_mode in ("pixels", "symbolic"),
         "run.actor_cpus": config.run.actor_cpus >= 0,
-        "run.learner_cpus": config.run.learner_cpus > 0,
         "run.learner_gpus": config.run.learner_gpus >= 0,
         "replay.prefill": config.replay.prefill >= 0,
-        **{f"run.{k}": config.run[k] > 0 for k in
-           ("cycles", "time_limit", "actors", "envs_per_actor", "chunk_steps", "max_lead")},
-        **{f"{k}": config[k.split(".")[0]][k.split(".")[1]] > 0 for k in
-           ("replay.capacity_steps", "eval.every", "eval.episodes")},
-        **{f"model.{k}": config.model[k] > 0 for k in
-           ("deter", "stoch", "classes", "units", "layers", "cnn_depth", "embed", "grid_embed",
-            "grid_values")},
+        **{key: _get(config, key) > 0 for key in POSITIVE},
     }
     for key, ok in checks.items():
         if not ok:
-            value = config
-            for part in key.split("."):
-                value = value[part]
-            raise ValueError(f"{key}: invalid value {value!r}")
+            raise ValueError(f"{key}: invalid value {_get(config, key)!r}")
     return config

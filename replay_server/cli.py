@@ -56,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stop-with-parent", action="store_true",
                    help="stop (draining as on SIGTERM) when the process that started it exits")
     p.add_argument("--status-interval", type=float, default=60.0, help="seconds between status lines")
-    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    p.add_argument("--log-level", default="INFO", type=str.upper,
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
 
 

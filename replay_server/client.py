@@ -218,10 +218,10 @@ class BatchIterator:
 
     def __next__(self) -> dict[str, np.ndarray]:
         item = self._queue.get()
-        if item is self._DONE:
-            self._queue.put(item)
-            raise StopIteration
-        if isinstance(item, BaseException):
+        if item is self._DONE or isinstance(item, BaseException):
+            self._queue.put(item)  # the stream has ended: every later call ends the same way
+            if item is self._DONE:
+                raise StopIteration
             raise item
         return item
 

@@ -26,6 +26,10 @@ def test_presets_apply_left_to_right_and_overrides_last():
     ([], ["algo=dreamerv9"], "algo: invalid value"),
     ([], ["model=3"], "model: expected a mapping"),
     ([], ["horizon"], "expected key=value"),
+    ([], ["learner.publish_every=0"], "learner.publish_every: invalid value 0"),
+    ([], ["learner.log_every=0"], "learner.log_every: invalid value 0"),
+    ([], ["behavior.slow_critic_every=0"], "behavior.slow_critic_every: invalid value 0"),
+    ([], ["device=gpu"], "device: invalid value 'gpu'"),
 ])
 def test_bad_settings_name_the_key(presets, overrides, message):
     with pytest.raises(ValueError, match=message):

@@ -220,3 +220,20 @@ def test_a_sampler_waiting_on_an_empty_buffer_gets_the_first_episodes(start_serv
         client.insert([make_episode(10)])
         thread.join(30)
     assert got and got[0]["obs"].shape == (2, 4, 7, 7, 3) and got[0]["valid"].all()
+
+
+def test_a_failed_sample_stream_keeps_raising_instead_of_hanging(start_server):
+    server = start_server(capacity=100)
+    codes = []
+    with server.client(retries=0) as client, client.sample(2, 4) as batches:
+        def consume_twice():
+            for _ in range(2):
+                try:
+                    next(batches)
+                except grpc.RpcError as e:
+                    codes.append(e.code())
+
+        thread = threading.Thread(target=consume_twice, daemon=True)
+        thread.start()
+        thread.join(10)
+    assert codes == [grpc.StatusCode.FAILED_PRECONDITION] * 2

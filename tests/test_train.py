@@ -195,6 +195,8 @@ def test_bad_config_and_unreachable_replay_server_are_one_clear_message(tmp_path
         (["--set", "run.tasks=[MiniGrid-Nope-v0]", "run.steps_per_task=[1000]"],
          "run.tasks: 'MiniGrid-Nope-v0' cannot be made"),
         (["--set", "replay.sampling=uncertainty"], "replay.sampling: uncertainty needs"),
+        (["--set", "device=cuda"], "device: cuda needs run.learner_gpus > 0"),
+        (["--log-level", "loud"], "--log-level"),
         (["--replay-address", "127.0.0.1:9"], "replay server at 127.0.0.1:9 unreachable"),
     ]:
         result = subprocess.run([sys.executable, "-m", "cdreamer", "train", "--run-dir",
