@@ -140,13 +140,16 @@ class Learner:
 
     def _wait_for_ratio(self, steps_per_batch: int, should_stop) -> int | None:
         """Blocks until one more update keeps replayed <= train_ratio x env steps received;
-        returns the env steps received (None if asked to stop while waiting)."""
+        returns the env steps received (None if asked to stop while waiting). Env steps are
+        the server's steps minus its episodes (an episode's first step has no action), the
+        count the run's schedule and the workers' lead use too."""
         cfg = self.config
         needed = cfg.replay.prefill + (self.counters["replayed_steps"] + steps_per_batch) / cfg.train_ratio
         while self._env_steps < needed:  # ask the server only once the known count is used up
             if should_stop():
                 return None
-            self._env_steps = self.replay.info()["steps_received"]
+            info = self.replay.info()
+            self._env_steps = info["steps_received"] - info["episodes_received"]
             if self._env_steps < needed:
                 time.sleep(0.05)
         return self._env_steps

@@ -34,7 +34,7 @@ def replay(start_server):
     server = start_server(capacity=10_000)
     rng = np.random.default_rng(0)
     with server.client() as client:
-        client.insert([episode(20, rng) for _ in range(10)])  # 200 env steps
+        client.insert([episode(21, rng) for _ in range(10)])  # 200 env steps (210 steps stored)
     return server
 
 
@@ -68,22 +68,25 @@ def test_trains_publishes_versions_and_resumes_exactly(replay, tmp_path):
 
 
 def test_updates_are_paced_by_the_train_ratio(replay, tmp_path):
-    # (200 env steps - 72 of prefill) x ratio 1.0 / 64 steps per batch: 2 updates, then it
-    # waits for more data.
-    config = load(["dreamerv2", "tiny"], TINY + ["train_ratio=1.0", "replay.prefill=72"])
+    # (200 env steps - 76 of prefill) x ratio 1.0 / 64 steps per batch: 1 update, then it
+    # waits for more data (the 210 stored steps would allow 2, but first steps are no env steps).
+    config = load(["dreamerv2", "tiny"], TINY + ["train_ratio=1.0", "replay.prefill=76"])
     learner = Learner(config, tmp_path, replay.address)
     done = threading.Event()
     thread = threading.Thread(target=learner.run, kwargs={"should_stop": done.is_set})
     thread.start()
-    time.sleep(6)
-    assert learner.counters["updates"] == 2
+
+    def updates_after_settling(expected):
+        end = time.monotonic() + 60
+        while learner.counters["updates"] < expected and time.monotonic() < end:
+            time.sleep(0.1)
+        time.sleep(5.0)  # time for one more update, were it allowed
+        return learner.counters["updates"]
+
+    assert updates_after_settling(1) == 1
     with replay.client() as client:  # 64 more env steps allow exactly one more update
-        client.insert([episode(32, np.random.default_rng(1)) for _ in range(2)])
-    end = time.monotonic() + 30
-    while learner.counters["updates"] < 3 and time.monotonic() < end:
-        time.sleep(0.1)
-    time.sleep(1.0)
-    assert learner.counters["updates"] == 3
+        client.insert([episode(33, np.random.default_rng(1)) for _ in range(2)])
+    assert updates_after_settling(2) == 2
     done.set()
     thread.join(30)
     learner.close()
