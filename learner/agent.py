@@ -8,8 +8,8 @@ imagination from every valid posterior state of the batch. `Policy` is the actin
 import torch
 from torch import nn
 
-from learner.behavior import ActorCritic, Plan2Explore
-from learner.maths import disagreement
+from learner.behavior import ActorCritic, Plan2Explore, choose
+from learner.maths import disagreement, unimix
 from learner.world_model import WorldModel
 
 
@@ -23,11 +23,12 @@ class Policy(nn.Module):
                  ensemble: Plan2Explore | None = None):
         super().__init__()
         self.encoder, self.rssm = world_model.encoder, world_model.rssm
-        self.actor, self.ensemble = actor_critic, ensemble
+        self.actor, self.ensemble = actor_critic.actor, ensemble  # no critics: acting needs none
+        self.mix, self.action_dim = actor_critic.mix, actor_critic.action_dim
 
     def initial(self, batch: int) -> tuple[dict, torch.Tensor]:
         latent = self.rssm.initial(batch)
-        return latent, torch.zeros(batch, self.actor.action_dim, device=latent["deter"].device)
+        return latent, torch.zeros(batch, self.action_dim, device=latent["deter"].device)
 
     @torch.inference_mode()
     def forward(self, state, obs: torch.Tensor, is_first: torch.Tensor, sample: bool = True):
@@ -37,7 +38,7 @@ class Policy(nn.Module):
         latent = {"deter": latent["deter"] * keep, "stoch": latent["stoch"] * keep.unsqueeze(-1)}
         prior = self.rssm.img_step(latent, self.rssm.img_in_action(prev_action * keep), sample=False)
         post = self.rssm.obs_step(prior, self.rssm.obs_embed(self.encoder(obs)))
-        action = self.actor.act(self.rssm.feat(post), sample)
+        action = choose(unimix(self.actor(self.rssm.feat(post)), self.mix), sample)
         return (post, action), action
 
     def load_acting_weights(self, state: dict[str, torch.Tensor]) -> None:

@@ -17,6 +17,12 @@ from learner.nets import mlp
 from learner.world_model import ScalarHead, WorldModel
 
 
+def choose(logits: torch.Tensor, sample: bool = True) -> torch.Tensor:
+    """One-hot actions [N, A] from logits [N, A]: sampled, or the mode."""
+    index = torch.multinomial(logits.softmax(-1), 1).squeeze(-1) if sample else logits.argmax(-1)
+    return nn.functional.one_hot(index, logits.shape[-1]).float()
+
+
 class ActorCritic(nn.Module):
     def __init__(self, feat_dim: int, action_dim: int, config):
         super().__init__()
@@ -33,10 +39,7 @@ class ActorCritic(nn.Module):
         return unimix(self.actor(feat), self.mix)
 
     def act(self, feat: torch.Tensor, sample: bool = True) -> torch.Tensor:
-        """One-hot actions [N, A]: sampled, or the mode."""
-        logits = self.logits(feat)
-        index = torch.multinomial(logits.softmax(-1), 1).squeeze(-1) if sample else logits.argmax(-1)
-        return nn.functional.one_hot(index, logits.shape[-1]).float()
+        return choose(self.logits(feat), sample)
 
     def loss(self, world_model: WorldModel, start: dict[str, torch.Tensor],
              start_cont: torch.Tensor, reward_fn: Callable) -> tuple[torch.Tensor, torch.Tensor, dict]:

@@ -6,7 +6,7 @@ defaults:
   method: ""               # a short label of the configuration for reports; "" derives one
   device: cpu              # cpu | cuda | cuda:N
   precision: float32       # float32 | bf16 (autocast, CUDA only)
-  compile: false           # torch.compile the train step (CUDA)
+  compile: false           # torch.compile the encoder and decoder (CUDA)
   algo: dreamerv2          # loss details: dreamerv2 | dreamerv3
   batch_size: 16
   batch_length: 50
@@ -78,7 +78,7 @@ defaults:
     learner_gpus: 0.0
   replay:
     capacity_steps: 2000000
-    admission: fifo        # fifo | reservoir | coverage | random_evict
+    admission: fifo        # fifo | reservoir | coverage | random-evict
     sampling: uniform      # uniform | recent | reward | uncertainty
     prefill: 10000         # env steps of random acting before the first update
     fsync: true            # fsync every stored episode (off: faster, lost on power failure)

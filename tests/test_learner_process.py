@@ -45,6 +45,7 @@ def test_trains_publishes_versions_and_resumes_exactly(replay, tmp_path):
     published = torch.load(tmp_path / "weights" / "policy.pt", weights_only=False)
     assert published["version"] == 2
     assert set(published["state"]) == set(learner.agent.policy().state_dict())
+    assert {k.split(".")[0] for k in published["state"]} == {"encoder", "rssm", "actor"}
     records = [json.loads(line) for line in open(tmp_path / "learner_metrics.jsonl")]
     assert [r["updates"] for r in records] == [2, 4]
     for key in ("world_model_loss", "recon_loss", "reward_loss", "cont_loss", "kl", "kl_loss",
