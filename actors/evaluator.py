@@ -21,18 +21,20 @@ class Evaluator:
     def __init__(self, tasks: list[str], config: dict, obs_mode: str, time_limit: int,
                  action_dim: int, episodes: int, seed: int = 0):
         torch.set_num_threads(1)
+        self.seeds = [EVAL_SEED_OFFSET + seed * 1000 + i for i in range(episodes)]
+        torch.manual_seed(self.seeds[0])  # the untrained policy, as the seed says
         self.tasks = list(dict.fromkeys(tasks))  # each task once, in training order
         self.envs = {task: [make_env(task, obs_mode, time_limit, action_dim=action_dim)
                             for _ in range(episodes)] for task in self.tasks}
         shape, dtype = self.envs[self.tasks[0]][0].obs_space
         self.policy = Agent(shape, dtype, action_dim, Config(config)).policy().eval()
-        self.seeds = [EVAL_SEED_OFFSET + seed * 1000 + i for i in range(episodes)]
 
     def evaluate(self, state: dict[str, torch.Tensor] | None) -> list[dict]:
         """One record per task: {task, task_index, episodes, success, return}. `state` is the
         learner's acting weights (None: the untrained policy)."""
         if state is not None:
             self.policy.load_acting_weights(state)
+        torch.manual_seed(self.seeds[0])  # the same posterior samples every time
         records = []
         for index, task in enumerate(self.tasks):
             success, returns = self._episodes(self.envs[task])

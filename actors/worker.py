@@ -24,6 +24,7 @@ class EnvWorker:
                  obs_mode: str = "symbolic", time_limit: int = 100, action_dim: int | None = None,
                  seed: int = 0, token: str | None = None, score_episodes: bool = False):
         torch.set_num_threads(1)
+        torch.manual_seed(seed)  # its initial policy, latent samples and actions
         self.seed, self.obs_mode, self.time_limit = seed, obs_mode, time_limit
         self.rng = np.random.default_rng(seed)
         self.replay = ReplayClient(replay_address, token=token)

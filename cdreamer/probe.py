@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from actors.envs import collect, make_env, sequence_spec
+from actors.schedule import expand_tasks
 from cdreamer.run import run_config
 from learner.agent import Agent
 from learner.config import Config
@@ -30,7 +31,7 @@ def probe_episodes(config: Config, action_dim: int, episodes: int, seed: int
     """{task: [episode fields [T, ...]]}, random actions, for each task of the run's sequence."""
     rng = np.random.default_rng(seed)
     out = {}
-    for task in dict.fromkeys(config.run.tasks):
+    for task in dict.fromkeys(expand_tasks(config.run.tasks)):
         env = make_env(task, config.run.obs_mode, config.run.time_limit, action_dim=action_dim)
         out[task] = [collect(env, lambda _: int(rng.integers(action_dim)),
                              seed=PROBE_SEED_OFFSET + seed * 1000 + i) for i in range(episodes)]
@@ -72,7 +73,7 @@ def probe(run_dirs: list[Path], episodes: int = 10, seed: int = 0) -> list[dict]
                 raise ValueError(f"RUN_DIR: {run_dir}'s {key} ({mine}) differs from {runs[0][0]}'s "
                                  f"({theirs}); probe runs of one sequence and model together")
     torch.manual_seed(seed)
-    shape, dtype, action_dim = sequence_spec(list(first.run.tasks), first.run.obs_mode)
+    shape, dtype, action_dim = sequence_spec(expand_tasks(first.run.tasks), first.run.obs_mode)
     data = probe_episodes(first, action_dim, episodes, seed)
     rows = []
     for run_dir, config, checkpoint in runs:

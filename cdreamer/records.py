@@ -22,7 +22,8 @@ from torch.utils.tensorboard import SummaryWriter
 
 RECORD_KEYS = {
     "run": {"kind", "method", "seed", "tasks", "steps_per_task"},
-    "eval": {"kind", "env_step", "task", "task_index", "episodes", "success", "return"},
+    "eval": {"kind", "env_step", "task", "task_index", "episodes", "success", "return",
+             "policy_version"},
     "replay": {"kind", "env_step", "steps_by_task"},
     "collect": {"kind", "env_step", "task", "episodes", "return", "success"},
 }

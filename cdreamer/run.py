@@ -272,7 +272,7 @@ class Run:
     def _evaluate(self) -> None:
         total = self.schedule.total_steps
         if self.pending_eval and _ready(self.pending_eval[1]):
-            point, ref, groups = self.pending_eval
+            point, ref, groups, version = self.pending_eval
             self.pending_eval = None
             try:
                 results = ray.get(ref)
@@ -287,14 +287,18 @@ class Run:
                                 "success": successes / episodes})
             self.collected = {}
             for record in results:
-                self.log.write({"kind": "eval", "env_step": point, **record})
+                self.log.write({"kind": "eval", "env_step": point, **record,
+                                "policy_version": version})
                 self.latest_success[record["task"]] = record["success"]
             if point >= total:
                 self.done = True
         point = min(self.next_eval, total)
-        if self.pending_eval is None and self.env_steps >= point and not self.done:
+        # Not before the learner's first status: after a resume, a point already due would
+        # otherwise be evaluated with the fresh evaluator's untrained policy.
+        if self.pending_eval is None and self.status and self.env_steps >= point and not self.done:
             groups = self.replay.info(group_by="task")["steps_by_group"]
-            self.pending_eval = (point, self.evaluator.evaluate.remote(self.weights), groups)
+            self.pending_eval = (point, self.evaluator.evaluate.remote(self.weights), groups,
+                                 self.version)
             self.next_eval = (point // self.config.eval.every + 1) * self.config.eval.every
             if point >= total:
                 self.next_eval = total + 1  # only the final one is left

@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 import ray
+import torch
 
+from actors.evaluator import Evaluator
 from actors.worker import RemoteEnvWorker
 from cdreamer.run import start_ray
 from learner.agent import Agent
@@ -59,3 +61,18 @@ def test_a_fresh_worker_moves_to_a_new_task_at_once(ray_local, start_server):
     with server.client() as client:
         assert client.info(group_by="task")["episodes_by_group"] == {CROSSING: 4}
     ray.kill(worker)
+
+
+def test_evaluations_of_the_same_weights_agree_within_and_across_evaluators():
+    config = load(["minigrid3-cpu"])
+    task, action_dim = "MiniGrid-Empty-5x5-v0", 7
+    torch.manual_seed(0)
+    policy = Agent((7, 7, 3), "uint8", action_dim, config).policy()
+    with torch.no_grad():  # a sharp actor: its greedy action turns on the sampled latents
+        for p in policy.actor.parameters():
+            p.mul_(20)
+    weights = policy.state_dict()
+    make = lambda: Evaluator([task], config.to_dict(), "symbolic", 50, action_dim, episodes=16)
+    first, again = make(), make()
+    results = [first.evaluate(weights), first.evaluate(weights), again.evaluate(weights)]
+    assert results[0] == results[1] == results[2]

@@ -10,6 +10,7 @@ import torch
 import yaml
 
 from actors.envs import sequence_spec
+from actors.schedule import expand_tasks
 from cdreamer.probe import probe_episodes
 from learner.agent import Agent
 from learner.config import load
@@ -110,3 +111,10 @@ def test_bad_run_dirs_are_one_clear_error(tmp_path):
     done = cdreamer_probe(no_checkpoint, "--episodes", 0)
     assert done.returncode != 0 and "--episodes" in done.stderr
     assert not (tmp_path / "probe.json").exists()
+
+
+def test_a_run_on_a_named_sequence_is_probed_on_its_tasks():
+    cfg = load(["minigrid3-cpu"], ["run.tasks=[minigrid3]", "run.time_limit=20"])
+    _, _, action_dim = sequence_spec(expand_tasks(["minigrid3"]), "symbolic")
+    episodes = probe_episodes(cfg, action_dim, episodes=1, seed=0)
+    assert list(episodes) == expand_tasks(["minigrid3"]) and len(expand_tasks(["minigrid3"])) == 3

@@ -165,6 +165,8 @@ def test_stop_kill_and_resume_count_every_env_step_once(tmp_path, log, start_ser
     for task in TASKS:  # no evaluation point twice, none missing
         assert [r["env_step"] for r in records(run_dir, "eval") if r["task"] == task] == \
             [0, STEPS, 2 * STEPS, 3 * STEPS]
+    # ... and each after the first with trained weights, also one due at a resume
+    assert all(r["policy_version"] > 0 for r in records(run_dir, "eval") if r["env_step"] > 0)
     # The learner resumes too: after the clean stop exactly where it was; after the crash
     # from its last checkpoint (every 10 updates), so a few updates are redone.
     segments, current = [], []
