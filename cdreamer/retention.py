@@ -78,6 +78,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     for flag in ("steps_per_task", "capacity_steps", "record_every", "time_limit"):
         if getattr(args, flag) <= 0:
             parser.error(f"--{flag.replace('_', '-')}: must be positive, got {getattr(args, flag)}")
+    if args.seed < 0:
+        parser.error(f"--seed: must be >= 0, got {args.seed}")
     args.strategies = [s.strip().replace("_", "-") for s in args.strategies.split(",")]
     unknown = [s for s in args.strategies if s not in ADMISSIONS]
     if unknown or len(set(args.strategies)) != len(args.strategies):

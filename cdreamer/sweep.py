@@ -194,6 +194,9 @@ def main(argv: list[str] | None = None) -> None:
     try:
         args.seeds = parse_seeds(args.seeds)
         args.variants = [v for v in args.variants.split(",") if v]
+        if not args.variants or len(set(args.variants)) != len(args.variants):
+            raise ValueError(f"--variants: {','.join(args.variants)!r} is empty or repeats a "
+                             "variant (each has one run dir per seed)")
         todo = trials(args)
     except ValueError as e:
         p.exit(2, f"{p.prog}: error: {e}\n")

@@ -129,6 +129,7 @@ def validate(config: Config) -> Config:
     checks = {
         "algo": config.algo in ("dreamerv2", "dreamerv3"),
         "precision": config.precision in ("float32", "bf16"),
+        "seed": config.seed >= 0,
         "device": re.fullmatch(r"cpu|cuda(:\d+)?", config.device) is not None,
         "batch_length": config.batch_length > 1,
         "model.act": config.model.act in ("elu", "silu"),

@@ -30,6 +30,7 @@ def test_presets_apply_left_to_right_and_overrides_last():
     ([], ["learner.log_every=0"], "learner.log_every: invalid value 0"),
     ([], ["behavior.slow_critic_every=0"], "behavior.slow_critic_every: invalid value 0"),
     ([], ["device=gpu"], "device: invalid value 'gpu'"),
+    ([], ["seed=-1"], "seed: invalid value -1"),
 ])
 def test_bad_settings_name_the_key(presets, overrides, message):
     with pytest.raises(ValueError, match=message):

@@ -55,6 +55,7 @@ def test_retention_end_to_end(tmp_path):
 @pytest.mark.parametrize("flags, field", [
     (["--strategies", "fifo,lru"], "--strategies"),
     (["--steps-per-task", "0"], "--steps-per-task"),
+    (["--seed", "-1"], "--seed"),
     (["--tasks", "MiniGrid-Nope-v0", "MiniGrid-DoorKey-5x5-v0"], "--tasks"),
 ])
 def test_bad_input_names_the_field_and_writes_nothing(tmp_path, capsys, flags, field):

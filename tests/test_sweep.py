@@ -111,6 +111,11 @@ def test_seeds_and_variants_are_checked():
         ["p2e"], ["method=p2e+reservoir+recent", "replay.admission=reservoir", "replay.sampling=recent"])
     with pytest.raises(ValueError, match="'lifo' in 'lifo' is not an admission"):
         variant_overrides("lifo")
+    repeated = subprocess.run([sys.executable, "-m", "cdreamer", "sweep", "--preset",
+                               "minigrid3-cpu", "--seeds", "0", "--variants", "fifo,fifo"],
+                              capture_output=True, text=True, timeout=120)
+    assert repeated.returncode == 2 and "--variants: 'fifo,fifo'" in repeated.stderr
+    assert "Traceback" not in repeated.stderr
 
 
 @ray.remote
