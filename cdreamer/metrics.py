@@ -131,14 +131,16 @@ def run_metrics(run: RunCurves, refs: dict[str, list[RunCurves]] | None = None) 
 
 def forward_transfer(run: RunCurves, refs: dict[str, list[RunCurves]]) -> dict:
     phases = first_phases(run)
-    missing = [task for task in run.tasks if not refs.get(task)]
+    usable = {task: [ref for ref in refs.get(task, []) if ref.final_step >= end - start]
+              for task, (start, end) in phases.items()}  # as long as the task's phase at least
+    missing = [task for task in run.tasks if not usable[task]]
     if missing:
-        raise IncompleteRun(f"no single-task reference run for {missing}")
+        raise IncompleteRun(f"no single-task reference run (as long as its phase) for {missing}")
     out, per_task = {}, {}
     for task in run.tasks:
         start, end = phases[task]
         own = auc(run.curves[task], start, end)
-        reference = float(np.mean([auc(ref.curves[task], 0, end - start) for ref in refs[task]]))
+        reference = float(np.mean([auc(ref.curves[task], 0, end - start) for ref in usable[task]]))
         per_task[task] = {"auc": own, "auc_ref": reference}
     for name, which in (("paper", "auc"), ("continual_world", "auc_ref")):
         terms, undefined = {}, []

@@ -47,9 +47,17 @@ def build(run_dirs: list[Path], ref_dirs: list[Path] = (), performance: str = "s
             ref_skipped.append({"run_dir": str(ref_dir), "reason": f"a reference run trains one "
                                 f"task, this one {len(ref.tasks)}"})
             continue
+        if not (ref.curves[ref.tasks[0]][0] == ref.final_step).any():
+            ref_skipped.append({"run_dir": str(ref_dir), "reason": "incomplete: no evaluation "
+                                f"at the final step {ref.final_step}"})
+            continue
         refs[ref.tasks[0]].append(ref)
     groups, per_run = defaultdict(list), defaultdict(list)
     for run_dir, run in runs:
+        if (same := groups.get(run.method)) and run.tasks != same[0].tasks:
+            skipped.append({"run_dir": str(run_dir), "reason": f"tasks {run.tasks} differ from "
+                            f"those of the first {run.method} run; one method, one sequence"})
+            continue
         try:
             metrics = run_metrics(run, refs if refs else None)
         except IncompleteRun as e:

@@ -96,7 +96,7 @@ def test_missing_evaluations_use_the_latest_before_and_a_missing_end_is_incomple
     assert run_metrics(run)["per_task"][A]["forgetting"] == pytest.approx(0.5 - 0.4)
     with pytest.raises(IncompleteRun, match="no evaluation at the final step 200"):
         run_metrics(curves_from_records(log({A: RUN[A][:4], B: RUN[B][:4]})))
-    with pytest.raises(IncompleteRun, match="no single-task reference run for \\['TaskB'\\]"):
+    with pytest.raises(IncompleteRun, match="no single-task reference run .* for \\[.TaskB.\\]"):
         run_metrics(curves_from_records(log(RUN)), {A: refs()[A]})
     with pytest.raises(IncompleteRun, match="no run record"):
         curves_from_records([{"kind": "eval"}])
@@ -120,6 +120,29 @@ def test_summary_iqm_ci_and_mean_std():
     assert summarize(values, reps=1000, seed=0) == s  # seeded ...
     assert summarize(values, reps=1000, seed=1)["ci"] != s["ci"]  # ... by this seed
     assert summarize([math.nan, 0.5])["n"] == 1 and summarize([math.nan])["n"] == 0
+
+
+def test_an_unfinished_or_short_reference_is_not_used(tmp_path):
+    run = write_run(tmp_path / "run", log(RUN))
+    good = [write_run(tmp_path / f"ref-{t}", log({t: v[0]}, steps=(100,), method="single-task"))
+            for t, v in REFS.items()]
+    killed = write_run(tmp_path / "killed", log({A: [0.0, 1.0, None]}, steps=(100,),
+                                                method="single-task"))
+    short = write_run(tmp_path / "short", log({A: [0.0, 1.0]}, steps=(50,), method="single-task"))
+    expected, _ = build([run], good)
+    report, _ = build([run], good + [killed, short])
+    ft = "forward_transfer_continual_world"
+    assert report["methods"]["m"]["runs"][0][ft] == expected["methods"]["m"]["runs"][0][ft]
+    assert report["references"] == {A: 2, B: 1}  # the short one loads, but is not used for A
+    assert [s["run_dir"] for s in report["skipped"]] == [str(killed)]
+
+
+def test_a_run_of_a_method_on_other_tasks_is_skipped_by_name(tmp_path):
+    first = write_run(tmp_path / "ab", log(RUN, method="fifo"))
+    other = write_run(tmp_path / "cd", log({"TaskC": RUN[A], "TaskD": RUN[B]}, method="fifo"))
+    report, _ = build([first, other])
+    assert len(report["methods"]["fifo"]["runs"]) == 1
+    assert report["skipped"][0]["run_dir"] == str(other) and "TaskC" in report["skipped"][0]["reason"]
 
 
 def write_run(path, records):
