@@ -67,10 +67,11 @@ class EnvWorker:
 
     def run(self, steps: int) -> dict:
         """Steps every environment `steps` times. Returns what this call finished: env steps of
-        the episodes inserted (the steps of unfinished ones count when they finish), their
-        returns and successes (terminal with a positive last reward, as the evaluator counts
-        them), and the weight version and task now held."""
-        returns, successes, env_steps = [], 0, 0
+        the episodes inserted (the steps of unfinished ones count when they finish), and by the
+        task each episode was on, [episodes, return sum, successes] (terminal with a positive
+        last reward, as the evaluator counts them); and the weight version and task now held."""
+        finished: dict[str, list] = {}
+        env_steps = 0
         for _ in range(steps):
             actions = self._act()
             for i, env in enumerate(self.envs):
@@ -79,13 +80,15 @@ class EnvWorker:
                     self.episodes[i][key].append(value)
                 if step["is_last"]:
                     env_steps += len(self.episodes[i]["is_first"]) - 1
-                    successes += bool(step["is_terminal"] and step["reward"] > 0)
-                    returns.append(self._finish(i))
+                    counts = finished.setdefault(self.env_tasks[i], [0, 0.0, 0])
+                    counts[0] += 1
+                    counts[2] += bool(step["is_terminal"] and step["reward"] > 0)
+                    counts[1] += self._finish(i)  # after reading env_tasks[i]: it may switch
                     continue
                 self.steps[i] = env.step(int(actions[i]))
-        return {"env_steps": env_steps, "episodes": len(returns), "returns": returns,
-                "successes": successes,
-                "version": self.version, "task": self.task, "pid": os.getpid()}
+        return {"env_steps": env_steps, "episodes": sum(c[0] for c in finished.values()),
+                "finished": finished, "version": self.version, "task": self.task,
+                "pid": os.getpid()}
 
     def _act(self) -> np.ndarray:
         if self.version == 0:

@@ -335,10 +335,10 @@ class Run:
             return
         except ray.exceptions.RayTaskError as e:
             raise RunError(f"worker {i} failed: {cause(e)}") from None
-        if state["episodes"]:
-            counts = self.collected.setdefault(state["task"], [0, 0.0, 0])
-            for k, value in enumerate((state["episodes"], sum(state["returns"]), state["successes"])):
-                counts[k] += value
+        for task, counts in state["finished"].items():
+            total = self.collected.setdefault(task, [0, 0.0, 0])
+            for k, value in enumerate(counts):
+                total[k] += value
         if i in self.restarting:
             self.restarting.discard(i)
             self.log.write({"kind": "status", "env_step": self.env_steps,

@@ -41,6 +41,7 @@ def test_workers_insert_labelled_episodes_and_take_newer_weights(ray_local, star
     ray.get(worker.set_task.remote(CROSSING))
     counts = ray.get(worker.run.remote(45))  # acting with the policy now
     assert counts["version"] == 2 and counts["task"] == CROSSING
+    assert counts["finished"][DOORKEY][0] == 2  # the episodes under way finish on DoorKey
     with server.client() as client:
         info = client.info(group_by="task")
         batch = next(iter(client.sample(4, 8, num_batches=1)))
