@@ -74,11 +74,12 @@ def test_two_trials_complete_a_rerun_skips_them_and_a_failing_trial_is_retried_o
     again = sweep(tmp_path / "s", cluster, "--seeds", "0-1", "--set", *TRIAL)
     assert again.returncode == 0 and "2 of 2 trials done (2 skipped as finished)" in again.stderr
 
-    # Grid values 0..1 cannot embed Minigrid's object ids: the learner fails at its first update.
+    # Grid values 0..1 cannot embed Minigrid's object ids: the learner's batch check or the
+    # evaluator's embedding, whichever meets one first, fails the trial.
     failing = sweep(tmp_path / "f", cluster, "--seeds", "0", "--set", *TRIAL, "model.grid_values=2")
     assert failing.returncode != 0
     assert "retrying it once" in failing.stderr and "failed trials:" in failing.stderr
-    assert "IndexError" in failing.stderr or "index out of range" in failing.stderr
+    assert any(s in failing.stderr for s in ("model.grid_values = 2", "index out of range"))
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
