@@ -66,6 +66,9 @@ def check(config: Config) -> TaskSchedule:
         value = config.replay[key.split(".")[1]]
         if value not in names:
             raise ValueError(f"{key}: {value!r} unknown; choose from {sorted(names)}")
+    if config.device.startswith("cuda") and not config.run.learner_gpus:
+        raise ValueError(f"device: {config.device} needs run.learner_gpus > 0, or Ray places "
+                         "the learner where it sees no GPU")
     if config.replay.sampling == "uncertainty" and not config.plan2explore.enabled:
         raise ValueError("replay.sampling: uncertainty needs Plan2Explore's scores "
                          "(add the p2e preset or plan2explore.enabled=true)")
@@ -269,7 +272,7 @@ class Run:
     def _evaluate(self) -> None:
         total = self.schedule.total_steps
         if self.pending_eval and _ready(self.pending_eval[1]):
-            point, ref, groups = self.pending_eval
+            point, ref, groups, version = self.pending_eval
             self.pending_eval = None
             try:
                 results = ray.get(ref)
@@ -284,14 +287,18 @@ class Run:
                                 "success": successes / episodes})
             self.collected = {}
             for record in results:
-                self.log.write({"kind": "eval", "env_step": point, **record})
+                self.log.write({"kind": "eval", "env_step": point, **record,
+                                "policy_version": version})
                 self.latest_success[record["task"]] = record["success"]
             if point >= total:
                 self.done = True
         point = min(self.next_eval, total)
-        if self.pending_eval is None and self.env_steps >= point and not self.done:
+        # Not before the learner's first status: after a resume, a point already due would
+        # otherwise be evaluated with the fresh evaluator's untrained policy.
+        if self.pending_eval is None and self.status and self.env_steps >= point and not self.done:
             groups = self.replay.info(group_by="task")["steps_by_group"]
-            self.pending_eval = (point, self.evaluator.evaluate.remote(self.weights), groups)
+            self.pending_eval = (point, self.evaluator.evaluate.remote(self.weights), groups,
+                                 self.version)
             self.next_eval = (point // self.config.eval.every + 1) * self.config.eval.every
             if point >= total:
                 self.next_eval = total + 1  # only the final one is left
@@ -328,10 +335,10 @@ class Run:
             return
         except ray.exceptions.RayTaskError as e:
             raise RunError(f"worker {i} failed: {cause(e)}") from None
-        if state["episodes"]:
-            counts = self.collected.setdefault(state["task"], [0, 0.0, 0])
-            for k, value in enumerate((state["episodes"], sum(state["returns"]), state["successes"])):
-                counts[k] += value
+        for task, counts in state["finished"].items():
+            total = self.collected.setdefault(task, [0, 0.0, 0])
+            for k, value in enumerate(counts):
+                total[k] += value
         if i in self.restarting:
             self.restarting.discard(i)
             self.log.write({"kind": "status", "env_step": self.env_steps,

@@ -23,7 +23,8 @@ import numpy as np
 
 from replay_server.admission import ADMISSIONS
 from replay_server.embedding import EpisodeEmbedder
-from replay_server.errors import DeadlineExceeded, FailedPrecondition, InvalidArgument, Unavailable
+from replay_server.errors import (DeadlineExceeded, FailedPrecondition, InvalidArgument,
+                                   ResourceExhausted, Unavailable)
 from replay_server.index import Entry, Index
 from replay_server.rate_limiter import RateLimiter
 from replay_server.sampling import SAMPLINGS, Catalog, start_positions
@@ -70,6 +71,19 @@ class BufferConfig:
             if not ok:
                 raise ValueError(f"{name}: invalid value {getattr(self, name)!r}"
                                  + _CHOICES.get(name, ""))
+        if self.signature is not None:
+            if VALID_FIELD in self.signature:
+                raise ValueError(f"field: the name {VALID_FIELD!r} is reserved for the padding "
+                                 "mask of sampled batches")
+            for name, option in self.fields_read().items():
+                if name not in self.signature:
+                    raise ValueError(f"{option}: field {name!r} is not in the signature "
+                                     f"{sorted(self.signature)}")
+
+    def fields_read(self) -> dict[str, str]:
+        """{field: the option naming it} for the fields admission and sampling read."""
+        return {**({self.coverage_field: "coverage_field"} if self.admission == "coverage" else {}),
+                **({self.reward_field: "reward_field"} if self.sampling == "reward" else {})}
 
     def selector(self):
         options = {"recent": {"fraction": self.recent_fraction},
@@ -77,6 +91,7 @@ class BufferConfig:
         return SAMPLINGS[self.sampling](**options.get(self.sampling, {}))
 
 
+_READERS = {"coverage_field": "coverage admission embeds", "reward_field": "reward sampling sums"}
 _CHOICES = {"admission": f"; choose from {sorted(ADMISSIONS)}",
             "sampling": f"; choose from {sorted(SAMPLINGS)}",
             "min_steps": "; must be between 0 and capacity_steps"}
@@ -124,11 +139,11 @@ class ReplayBuffer:
         snapshot, records, seq = self.dir.load()
         for state in ([snapshot] if snapshot else []) + records:
             self._apply(state)
-        self.admission.rebuild(self.index)
         for entry in list(self.index.entries.values()):
             if not episode_file_ok(self.dir.episode_path(entry.id), self._layout(entry.steps)):
                 log.warning("episode %d: file missing or incomplete, dropped", entry.id)
                 self.index.remove(entry.id)
+        self.admission.rebuild(self.index)  # after the drops: a dropped id must not be a victim
         self.dir.drop_unreferenced(set(self.index.entries))
         if snapshot or records:
             log.info("restored %d episodes (%d steps) from %s", len(self.index),
@@ -140,7 +155,7 @@ class ReplayBuffer:
         if record.get("signature") is not None:
             restored = signature_from_json(record["signature"])
             if self.signature is not None and restored != self.signature:
-                raise ValueError(f"signature: the flags' fields differ from the data dir's "
+                raise ValueError(f"field: the signature differs from the data dir's "
                                  f"{signature_json(restored)}")
             self.signature = restored
         for data in record.get("entries", []):
@@ -158,14 +173,16 @@ class ReplayBuffer:
             raise Unavailable("the server is shutting down and takes no new inserts")
         return InsertStream(self)
 
+    def _check_fields_read(self, signature: Signature) -> None:
+        for name, option in self.config.fields_read().items():
+            if name not in signature:
+                raise InvalidArgument(f"fields: {_READERS[option]} field {name!r} "
+                                      f"(--{option.replace('_', '-')}), which the episodes lack")
+
     def _embedder(self, signature: Signature) -> EpisodeEmbedder | None:
         if self.config.admission != "coverage":
             return None
-        name = self.config.coverage_field
-        if name not in signature:
-            raise InvalidArgument(f"fields: coverage admission embeds field {name!r} "
-                                  f"(--coverage-field), which the episodes lack")
-        return _embedder(signature[name].shape, self.config.seed)
+        return _embedder(signature[self.config.coverage_field].shape, self.config.seed)
 
     def _commit(self, staged: list[StagedEpisode], signature: Signature) -> int:
         with self.lock:
@@ -206,8 +223,8 @@ class ReplayBuffer:
     # ----- sample
 
     def sample(self, batch_size: int, length: int, rng: np.random.Generator,
-               deadline: float | None = None, is_active: Callable[[], bool] = lambda: True
-               ) -> "SampledRows":
+               deadline: float | None = None, is_active: Callable[[], bool] = lambda: True,
+               max_sequence_bytes: int | None = None) -> "SampledRows":
         """Chooses one batch's sequences; read them with the returned `SampledRows`."""
         if batch_size <= 0:
             raise InvalidArgument(f"batch_size: must be positive, got {batch_size}")
@@ -216,7 +233,9 @@ class ReplayBuffer:
         with self.lock:
             if self.closing:
                 raise Unavailable("the server is shutting down")
+            self._check_fits(length, max_sequence_bytes)
             self._wait_until_allowed(deadline, is_active)
+            self._check_fits(length, max_sequence_bytes)  # a wait on an empty buffer had no signature
             catalog, draw = self._draw()
             positions = draw(rng, batch_size)
             ids, steps = catalog.ids[positions], catalog.steps[positions]
@@ -226,6 +245,11 @@ class ReplayBuffer:
         starts = start_positions(rng, steps, length)
         layouts = [self._layout(int(n)) for n in steps]
         return SampledRows(self.signature, length, fds, layouts, starts.tolist(), steps.tolist())
+
+    def _check_fits(self, length: int, max_bytes: int | None) -> None:
+        if max_bytes is not None and (size := self.sequence_bytes(length)) > max_bytes:
+            raise ResourceExhausted(f"sequence_length: one sequence of {length} steps is "
+                                    f"{size} bytes, over the {max_bytes}-byte message limit")
 
     def _wait_until_allowed(self, deadline, is_active) -> None:
         if not self.limiter.enabled and not self.index.entries:
@@ -369,6 +393,7 @@ class InsertStream:
                                      if config.sampling == "uncertainty" else "")
                                   + f", got {score}")
         signature = self.signature or signature_of(fields)
+        self.buffer._check_fields_read(signature)
         embedder = self.buffer._embedder(signature)
         reward = fields.get(config.reward_field)
         entry = Entry(id=-1, steps=steps, metadata=dict(metadata), score=float(score),

@@ -39,6 +39,11 @@ def run_cli(*args, timeout=60):
     (["--capacity-steps", "100", "--port", "70000"], "--port"),
     (["--capacity-steps", "100", "--field", "obs:uint9:3"], "obs:uint9:3"),
     (["--capacity-steps", "100", "--tls-cert", "c.pem"], "--tls-key"),
+    (["--capacity-steps", "100", "--field", "valid:bool:"], "--field"),
+    (["--capacity-steps", "100", "--field", "obs:uint8:3", "--admission", "coverage",
+      "--coverage-field", "image"], "--coverage-field"),
+    (["--capacity-steps", "100", "--field", "obs:uint8:3", "--sampling", "reward"],
+     "--reward-field"),
 ])
 def test_bad_flags_get_one_clear_message(tmp_path, args, names):
     result = run_cli("--port", "0", "--data-dir", str(tmp_path / "d"), *args)
@@ -215,3 +220,20 @@ def test_a_sampler_waiting_on_an_empty_buffer_gets_the_first_episodes(start_serv
         client.insert([make_episode(10)])
         thread.join(30)
     assert got and got[0]["obs"].shape == (2, 4, 7, 7, 3) and got[0]["valid"].all()
+
+
+def test_a_failed_sample_stream_keeps_raising_instead_of_hanging(start_server):
+    server = start_server(capacity=100)
+    codes = []
+    with server.client(retries=0) as client, client.sample(2, 4) as batches:
+        def consume_twice():
+            for _ in range(2):
+                try:
+                    next(batches)
+                except grpc.RpcError as e:
+                    codes.append(e.code())
+
+        thread = threading.Thread(target=consume_twice, daemon=True)
+        thread.start()
+        thread.join(10)
+    assert codes == [grpc.StatusCode.FAILED_PRECONDITION] * 2

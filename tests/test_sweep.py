@@ -74,11 +74,12 @@ def test_two_trials_complete_a_rerun_skips_them_and_a_failing_trial_is_retried_o
     again = sweep(tmp_path / "s", cluster, "--seeds", "0-1", "--set", *TRIAL)
     assert again.returncode == 0 and "2 of 2 trials done (2 skipped as finished)" in again.stderr
 
-    # Grid values 0..1 cannot embed Minigrid's object ids: the learner fails at its first update.
+    # Grid values 0..1 cannot embed Minigrid's object ids: the learner's batch check or the
+    # evaluator's embedding, whichever meets one first, fails the trial.
     failing = sweep(tmp_path / "f", cluster, "--seeds", "0", "--set", *TRIAL, "model.grid_values=2")
     assert failing.returncode != 0
     assert "retrying it once" in failing.stderr and "failed trials:" in failing.stderr
-    assert "IndexError" in failing.stderr or "index out of range" in failing.stderr
+    assert any(s in failing.stderr for s in ("model.grid_values = 2", "index out of range"))
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
@@ -111,6 +112,11 @@ def test_seeds_and_variants_are_checked():
         ["p2e"], ["method=p2e+reservoir+recent", "replay.admission=reservoir", "replay.sampling=recent"])
     with pytest.raises(ValueError, match="'lifo' in 'lifo' is not an admission"):
         variant_overrides("lifo")
+    repeated = subprocess.run([sys.executable, "-m", "cdreamer", "sweep", "--preset",
+                               "minigrid3-cpu", "--seeds", "0", "--variants", "fifo,fifo"],
+                              capture_output=True, text=True, timeout=120)
+    assert repeated.returncode == 2 and "--variants: 'fifo,fifo'" in repeated.stderr
+    assert "Traceback" not in repeated.stderr
 
 
 @ray.remote
