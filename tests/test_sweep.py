@@ -85,10 +85,13 @@ def test_two_trials_complete_a_rerun_skips_them_and_a_failing_trial_is_retried_o
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_ctrl_c_or_sigterm_stops_every_trial_cleanly(cluster, tmp_path, sig):
     long_trial = [*TRIAL, "run.steps_per_task=[100000]"]
+    # SIGINT restored for the sweep: a suite started in the background (`cmd &` in a script)
+    # ignores it, and Python then installs no Ctrl-C handler.
     proc = subprocess.Popen([sys.executable, "-m", "cdreamer", "sweep", "--preset", "minigrid3-cpu",
                              "--variants", "fifo", "--ray-address", cluster, "--dir", str(tmp_path),
                              "--no-progress", "--seeds", "0", "--set", *long_trial],
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     metrics = tmp_path / "fifo" / "seed0" / "metrics.jsonl"
     deadline = time.monotonic() + 150
     # As early as a run can be stopped: its learner is still waiting for the first episode.

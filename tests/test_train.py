@@ -165,8 +165,10 @@ def test_stop_kill_and_resume_count_every_env_step_once(tmp_path, log, start_ser
     for task in TASKS:  # no evaluation point twice, none missing
         assert [r["env_step"] for r in records(run_dir, "eval") if r["task"] == task] == \
             [0, STEPS, 2 * STEPS, 3 * STEPS]
-    # ... and each after the first with trained weights, also one due at a resume
-    assert all(r["policy_version"] > 0 for r in records(run_dir, "eval") if r["env_step"] > 0)
+    # ... and each after a resume with the resumed learner's weights, also one due at once
+    # (before, a fresh learner may not have published yet)
+    assert all(r["policy_version"] > 0 for r in records(run_dir, "eval")
+               if r["env_step"] > stopped["env_step"])
     # The learner resumes too: after the clean stop exactly where it was; after the crash
     # from its last checkpoint (every 10 updates), so a few updates are redone.
     segments, current = [], []
