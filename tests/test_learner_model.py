@@ -382,14 +382,18 @@ def test_imagine_layout():
 
 # --- 7. actor-critic -----------------------------------------------------------------------
 
+def imagination_setup(algo):
+    """(world model, task actor-critic, start states [N, ...], N) from one batch's posteriors."""
+    agent = make_agent("vector", algo)
+    with torch.no_grad():
+        _, _, post = agent.world_model.loss(make_batch())
+    start = {k: v.flatten(0, 1) for k, v in post.items()}
+    return agent.world_model, agent.task_behavior, start, start["deter"].shape[0]
+
+
 @pytest.mark.parametrize("algo", ALGOS)
 def test_actor_critic_zero_reward(algo):
-    agent = make_agent("vector", algo)
-    wm, ac = agent.world_model, agent.task_behavior
-    with torch.no_grad():
-        _, _, post = wm.loss(make_batch())
-    start = {k: v.flatten(0, 1) for k, v in post.items()}
-    n = start["deter"].shape[0]
+    wm, ac, start, n = imagination_setup(algo)
     zero = lambda feat, actions: torch.zeros(feat.shape[:2])
     actor_loss, critic_loss, metrics = ac.loss(wm, start, torch.ones(n), zero)
     assert actor_loss.dim() == 0 and critic_loss.dim() == 0
@@ -408,13 +412,8 @@ def test_actor_critic_zero_reward(algo):
 
 @pytest.mark.parametrize("algo", ALGOS)
 def test_imagination_from_terminal_start_states_is_not_trained_on(algo):
-    agent = make_agent("vector", algo)
-    wm, ac = agent.world_model, agent.task_behavior
-    with torch.no_grad():
-        _, _, post = wm.loss(make_batch())
-    start = {k: v.flatten(0, 1) for k, v in post.items()}
+    wm, ac, start, n = imagination_setup(algo)
     one = lambda feat, actions: torch.ones(feat.shape[:2])
-    n = start["deter"].shape[0]
     actor_loss, critic_loss, _ = ac.loss(wm, start, torch.zeros(n), one)
     assert actor_loss == 0 and critic_loss == 0
     actor_loss, critic_loss, _ = ac.loss(wm, start, torch.ones(n), one)
