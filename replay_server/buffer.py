@@ -1,10 +1,19 @@
 """The replay buffer: admission, sampling and rate limiting over a durable data dir.
 
-Inserts arrive as streams (`InsertStream`): each episode is validated and
-written to incoming/ as it arrives, outside the lock; `commit` then runs the
-admission rule over the stream's episodes, moves the survivors into
-episodes/, and syncs one journal record before it returns. Validation
-happens before anything shared changes, so a rejected stream stores nothing.
+Inserts arrive as streams (`InsertStream`, staging.py): each episode is
+validated and written to incoming/ as it arrives; `commit` then moves the
+stream's files into episodes/, runs the admission rule in memory, and syncs
+one journal record before it returns. Two locks:
+
+    commit_lock  serialises commits and checkpoints, held across their disk I/O
+    lock         guards the in-memory state that sampling reads; never held
+                 across disk I/O, so a slow fsync does not stall samplers
+
+All-or-nothing: a commit's disk steps either happen before memory changes
+(renames: undone by deleting the files) or are undone after (a failed journal
+append truncates the journal and rolls memory back to an undo point). When an
+undo itself fails the buffer stops writing (`failed`): memory and disk then
+still agree up to the last good commit, and a restart continues from there.
 """
 
 import functools
@@ -12,26 +21,25 @@ import json
 import logging
 import os
 import threading
-import time
-import uuid
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from replay_server import wire
 from replay_server.admission import ADMISSIONS
-from replay_server.embedding import EpisodeEmbedder
-from replay_server.errors import (DeadlineExceeded, FailedPrecondition, InvalidArgument,
-                                   ResourceExhausted, Unavailable)
+from replay_server.errors import (FailedPrecondition, InvalidArgument, ReplayError,
+                                  ResourceExhausted, Unavailable, disk_error)
 from replay_server.index import Entry, Index
 from replay_server.rate_limiter import RateLimiter
 from replay_server.sampling import SAMPLINGS, Catalog, start_positions
-from replay_server.storage import (DataDir, EpisodeLayout, Journal, episode_file_ok, fsync_dir,
-                                   read_rows, signature_from_json, signature_json, write_episode,
-                                   write_json_atomic)
-from replay_server.tensors import VALID_FIELD, Signature, check_episode, signature_of
+from replay_server.staging import InsertStream, StagedEpisode, episode_layout
+from replay_server.storage import (DataDir, EpisodeLayout, Journal, JournalBroken, episode_file_ok,
+                                   fsync_dir, read_rows, remove_quietly, signature_from_json,
+                                   signature_json, write_json_atomic)
+from replay_server.tensors import VALID_FIELD, Signature
 
 log = logging.getLogger("replay_server")
 
@@ -54,6 +62,14 @@ class BufferConfig:
     fsync: bool = True
     allow_nonfinite: bool = False
     snapshot_every: int = 1000  # journal records between automatic snapshots
+    # Request bounds (documented in the README's contract section).
+    max_sample_rows: int = 4096
+    max_batch_bytes: int = 1 << 30
+    max_metadata_keys: int = 32
+    max_metadata_bytes: int = 4096
+    stage_factor: float = 2.0  # a stream stages <= factor x capacity bytes + one episode
+    dedup_window: int = 10_000  # insert ids remembered for exactly-once retries
+    max_sample_files: int = 4096  # episode files open at once for batches in flight
     signature: Signature | None = field(default=None, compare=False)
 
     def __post_init__(self):
@@ -66,6 +82,13 @@ class BufferConfig:
             "samples_per_insert": self.samples_per_insert >= 0,
             "min_steps": 0 <= self.min_steps <= self.capacity_steps,
             "snapshot_every": self.snapshot_every > 0,
+            "max_sample_rows": self.max_sample_rows > 0,
+            "max_batch_bytes": self.max_batch_bytes > 0,
+            "max_metadata_keys": self.max_metadata_keys >= 0,
+            "max_metadata_bytes": self.max_metadata_bytes >= 0,
+            "stage_factor": self.stage_factor > 0,
+            "dedup_window": self.dedup_window >= 0,
+            "max_sample_files": self.max_sample_files > 0,
         }
         for name, ok in checks.items():
             if not ok:
@@ -91,16 +114,9 @@ class BufferConfig:
         return SAMPLINGS[self.sampling](**options.get(self.sampling, {}))
 
 
-_READERS = {"coverage_field": "coverage admission embeds", "reward_field": "reward sampling sums"}
 _CHOICES = {"admission": f"; choose from {sorted(ADMISSIONS)}",
             "sampling": f"; choose from {sorted(SAMPLINGS)}",
             "min_steps": "; must be between 0 and capacity_steps"}
-
-
-@dataclass(eq=False)
-class StagedEpisode:
-    path: Path
-    entry: Entry  # id assigned at commit
 
 
 class ReplayBuffer:
@@ -108,7 +124,9 @@ class ReplayBuffer:
         self.config = config
         self.dir = DataDir(data_dir)
         self._check_persistent_config()
-        self.lock = threading.Condition()
+        self.lock = threading.Lock()
+        self.commit_lock = threading.Lock()
+        self._checkpoint_lock = threading.Lock()
         self.limiter = RateLimiter(config.samples_per_insert, config.min_steps)
         self.selector = config.selector()
         self.admission = ADMISSIONS[config.admission](config.capacity_steps, config.seed)
@@ -116,9 +134,14 @@ class ReplayBuffer:
         self.signature: Signature | None = config.signature
         self.counters = Counter(next_id=0, episodes_received=0, steps_received=0,
                                 steps_sampled=0, batches_sampled=0)
+        self.inserts: OrderedDict[str, tuple[int, int]] = OrderedDict()  # insert_id -> counts
         self.closing = False
+        self.failed: str | None = None  # why writing stopped, once it has
+        self.on_change: list[Callable[[], None]] = []  # after commits (wakes waiting samplers)
+        self.on_failed: list[Callable[[str], None]] = []
+        self.staged_bytes = 0  # over every open stream, under self.lock
+        self.open_files = 0  # held by batches in flight, under self.lock
         self._draw_cache: tuple[int, Catalog, Callable] | None = None
-        self._checkpoint_lock = threading.Lock()
         self._journal_seq = self._restore()
         self.journal = Journal(self.dir.journal_path(self._journal_seq))
 
@@ -161,108 +184,233 @@ class ReplayBuffer:
         for data in record.get("entries", []):
             self.index.add(Entry.from_json(data))
         for episode_id in record.get("evicted", []):
-            self.index.remove(episode_id)
+            if episode_id in self.index.entries:
+                self.index.remove(episode_id)
+            else:  # never written by this version; tolerated so an old dir still opens
+                log.warning("journal: evicted episode %d was not stored; ignored", episode_id)
         for key, value in record["counters"].items():
             self.counters[key] = value
         self.admission.load_state(record["admission"])
+        for insert_id, received, admitted in record.get("inserts", []):
+            self._remember(insert_id, received, admitted)
+
+    def _remember(self, insert_id: str, received: int, admitted: int) -> None:
+        self.inserts[insert_id] = (received, admitted)
+        while len(self.inserts) > self.config.dedup_window:
+            self.inserts.popitem(last=False)
 
     # ----- insert
 
-    def insert_stream(self) -> "InsertStream":
-        if self.closing:
-            raise Unavailable("the server is shutting down and takes no new inserts")
+    def insert_stream(self) -> InsertStream:
+        self._check_writable()
         return InsertStream(self)
 
-    def _check_fields_read(self, signature: Signature) -> None:
-        for name, option in self.config.fields_read().items():
-            if name not in signature:
-                raise InvalidArgument(f"fields: {_READERS[option]} field {name!r} "
-                                      f"(--{option.replace('_', '-')}), which the episodes lack")
+    def _check_writable(self) -> None:
+        if self.failed:
+            raise Unavailable(f"the server has stopped writing: {self.failed}")
+        if self.closing:
+            raise Unavailable("the server is shutting down and takes no new inserts")
 
-    def _embedder(self, signature: Signature) -> EpisodeEmbedder | None:
-        if self.config.admission != "coverage":
-            return None
-        return _embedder(signature[self.config.coverage_field].shape, self.config.seed)
+    def capacity_bytes(self, signature: Signature) -> int:
+        """The most the buffer's episode files can take on disk with this signature: a full
+        buffer of one-step episodes (each file's header, alignment and trailer included)."""
+        return self.config.capacity_steps * episode_layout(signature, 1).size if signature else 0
 
-    def _commit(self, staged: list[StagedEpisode], signature: Signature) -> int:
+    def reserve_staging(self, nbytes: int, signature: Signature, where: str) -> None:
+        """Counts a stream's staged bytes against the limit for all streams together."""
+        limit = 2 * self.config.stage_factor * self.capacity_bytes(signature) + nbytes
         with self.lock:
-            if self.signature is not None and signature != self.signature:
+            if self.staged_bytes + nbytes > limit:
+                raise ResourceExhausted(
+                    f"{where}: open insert streams already stage {self.staged_bytes} bytes; "
+                    f"with {nbytes} more they would pass {limit:.0f} (2 x --stage-factor x "
+                    "the buffer's capacity in bytes, plus one episode)")
+            self.staged_bytes += nbytes
+
+    def release_staging(self, nbytes: int) -> None:
+        with self.lock:
+            self.staged_bytes -= nbytes
+
+    def duplicate_of(self, insert_id: str) -> tuple[int, int] | None:
+        with self.lock:
+            return self.inserts.get(insert_id)
+
+    def commit(self, stream: InsertStream) -> tuple[int, int, bool]:
+        """(episodes received, of them still stored, whether the stream's insert_id was
+        committed before: then nothing is stored and the counts are the first commit's).
+        Durable when it returns; every failure leaves memory and disk as they were."""
+        with self.commit_lock:
+            self._check_not_failed()  # a stream under way when shutdown began still commits
+            if stream.insert_id and (counts := self.duplicate_of(stream.insert_id)):
+                return *counts, True
+            if self.signature is not None and stream.signature != self.signature:
                 raise InvalidArgument("fields: another stream fixed a different signature first: "
                                       f"{signature_json(self.signature)}")
-            first_new_id = self.counters["next_id"]
-            evicted = []
-            for item in staged:
-                item.entry.id = self.counters["next_id"]
-                self.counters.update(next_id=1, episodes_received=1, steps_received=item.entry.steps)
-                evicted += self.admission.offer(item.entry, self.index)
-            kept = [s for s in staged if s.entry.id in self.index.entries]
-            dropped = [s for s in staged if s.entry.id not in self.index.entries]
-            for item in kept:
-                os.rename(item.path, self.dir.episode_path(item.entry.id))
-            if kept and self.config.fsync:
-                fsync_dir(self.dir.episodes)
-            self.signature = signature
-            self.journal.append({
-                "signature": signature_json(signature),
-                "entries": [s.entry.to_json() for s in kept],
-                "evicted": [i for i in evicted if i < first_new_id],
-                "counters": dict(self.counters),
-                "admission": self.admission.state(),
-            }, fsync=self.config.fsync)
-            for episode_id in evicted:
-                if episode_id < first_new_id:  # the stream's own evicted ones are in incoming/
-                    self.dir.episode_path(episode_id).unlink()
-            self.lock.notify_all()
+            first_id = self.counters["next_id"]
+            paths = self._move_in(stream.staged, first_id)
+            with self.lock:
+                undo = (self.index.undo_point(), self.admission.undo_point(self.index),
+                        Counter(self.counters), self.signature)
+                evicted = self._offer(stream.staged, first_id)
+                kept = [e.entry for e in stream.staged if e.entry.id in self.index.entries]
+                self.signature = stream.signature
+                record = {"signature": signature_json(stream.signature),
+                          "entries": [e.to_json() for e in kept],
+                          "evicted": [i for i in evicted if i < first_id],
+                          "counters": dict(self.counters), "admission": self.admission.state()}
+                if stream.insert_id:
+                    record["inserts"] = [[stream.insert_id, len(stream.staged), len(kept)]]
+            self._append_or_roll_back(record, undo, paths)
+            if stream.insert_id:
+                with self.lock:
+                    self._remember(stream.insert_id, len(stream.staged), len(kept))
+            for episode_id in evicted:  # journaled as gone: a file left over is deleted on start
+                remove_quietly(self.dir.episode_path(episode_id))
             snapshot_due = self.journal.num_records >= self.config.snapshot_every
-        for item in dropped:
-            item.path.unlink()
+        self._changed()
         if snapshot_due:
-            self.checkpoint()
-        return len(kept)
+            try:
+                self.checkpoint()
+            except ReplayError as e:  # the commit is durable regardless; the journal goes on
+                log.error("automatic snapshot failed (%s); the journal keeps growing", e)
+        return len(stream.staged), len(kept), False
+
+    def _move_in(self, staged: list[StagedEpisode], first_id: int) -> list[Path]:
+        """Renames the staged files to their ids' names in episodes/ (unreferenced until the
+        journal names them); on failure removes those already moved."""
+        moved = []
+        try:
+            for i, item in enumerate(staged):
+                path = self.dir.episode_path(first_id + i)
+                os.rename(item.path, path)
+                moved.append(path)
+            if moved and self.config.fsync:
+                fsync_dir(self.dir.episodes)
+        except OSError as e:
+            for path in moved:
+                remove_quietly(path)
+            raise disk_error("commit: moving episodes into the data dir", e) from e
+        return moved
+
+    def _offer(self, staged: list[StagedEpisode], first_id: int) -> list[int]:
+        evicted = []
+        for i, item in enumerate(staged):
+            item.entry.id = first_id + i
+            self.counters.update(next_id=1, episodes_received=1, steps_received=item.entry.steps)
+            evicted += self.admission.offer(item.entry, self.index)
+        return evicted
+
+    def _append_or_roll_back(self, record: dict, undo: tuple, paths: list[Path]) -> None:
+        try:
+            self.journal.append(record, fsync=self.config.fsync)
+            return
+        except JournalBroken as e:
+            self._fail(str(e))  # memory is rolled back below; only new writes stop
+            error = Unavailable(f"commit: {e}")
+        except OSError as e:
+            error = disk_error("commit: journal append", e)
+        index_undo, admission_undo, counters, signature = undo
+        with self.lock:
+            self.index.rollback(index_undo)
+            self.admission.rollback(admission_undo, self.index)
+            self.counters, self.signature = counters, signature
+        for path in paths:
+            remove_quietly(path)
+        self._changed()
+        raise error
+
+    def _fail(self, reason: str) -> None:
+        if self.failed:
+            return
+        self.failed = reason
+        log.error("stopped writing: %s; inserts are refused until a restart", reason)
+        for callback in self.on_failed:
+            callback(reason)
+
+    def _changed(self) -> None:
+        for callback in self.on_change:
+            callback()
 
     # ----- sample
 
+    def check_sample_request(self, batch_size: int, length: int) -> None:
+        """The bounds that need no state."""
+        if not 0 < batch_size <= self.config.max_sample_rows:
+            raise InvalidArgument(f"batch_size: must be in [1, {self.config.max_sample_rows}] "
+                                  f"(--max-sample-rows), got {batch_size}")
+        if not 0 < length <= self.config.capacity_steps:
+            raise InvalidArgument(f"sequence_length: must be in [1, {self.config.capacity_steps}] "
+                                  f"(the capacity in steps), got {length}")
+
+    def blocked_reason(self) -> str | None:
+        """Why the rate limiter holds sampling back now, or None."""
+        with self.lock:
+            return self._blocked_reason()
+
+    def _blocked_reason(self) -> str | None:
+        return self.limiter.blocked_reason(self.index.num_steps, self.counters["steps_received"],
+                                           self.counters["steps_sampled"])
+
     def sample(self, batch_size: int, length: int, rng: np.random.Generator,
-               deadline: float | None = None, is_active: Callable[[], bool] = lambda: True,
-               max_sequence_bytes: int | None = None) -> "SampledRows":
-        """Chooses one batch's sequences; read them with the returned `SampledRows`."""
-        if batch_size <= 0:
-            raise InvalidArgument(f"batch_size: must be positive, got {batch_size}")
-        if length <= 0:
-            raise InvalidArgument(f"sequence_length: must be positive, got {length}")
+               message_bytes: int) -> "SampledRows | None":
+        """Chooses one batch's sequences (read them with the returned `SampledRows`, then close
+        it), or None while the rate limiter holds sampling back."""
+        self.check_sample_request(batch_size, length)
         with self.lock:
             if self.closing:
                 raise Unavailable("the server is shutting down")
-            self._check_fits(length, max_sequence_bytes)
-            self._wait_until_allowed(deadline, is_active)
-            self._check_fits(length, max_sequence_bytes)  # a wait on an empty buffer had no signature
+            if not self.limiter.enabled and not self.index.entries:
+                raise FailedPrecondition("the buffer is empty; insert episodes before sampling")
+            if self.signature is not None:
+                self._check_fits(batch_size, length, message_bytes)
+            if self._blocked_reason():
+                return None
             catalog, draw = self._draw()
             positions = draw(rng, batch_size)
             ids, steps = catalog.ids[positions], catalog.steps[positions]
-            # Opened under the lock: an eviction may unlink the file, but an open fd still reads.
-            fds = [os.open(self.dir.episode_path(i), os.O_RDONLY) for i in ids]
+            files, rows_file = np.unique(ids, return_inverse=True)
+            fds = self._open_episodes(files)
             self.counters.update(steps_sampled=batch_size * length, batches_sampled=1)
         starts = start_positions(rng, steps, length)
         layouts = [self._layout(int(n)) for n in steps]
-        return SampledRows(self.signature, length, fds, layouts, starts.tolist(), steps.tolist())
+        return SampledRows(self.signature, length, [fds[i] for i in rows_file], layouts,
+                           starts.tolist(), steps.tolist(),
+                           functools.partial(self._close_episodes, fds))
 
-    def _check_fits(self, length: int, max_bytes: int | None) -> None:
-        if max_bytes is not None and (size := self.sequence_bytes(length)) > max_bytes:
-            raise ResourceExhausted(f"sequence_length: one sequence of {length} steps is "
-                                    f"{size} bytes, over the {max_bytes}-byte message limit")
+    def _open_episodes(self, ids: np.ndarray) -> list[int]:
+        """Opened under the lock: an eviction may unlink a file later, an open fd still reads."""
+        if self.open_files + len(ids) > self.config.max_sample_files:
+            raise ResourceExhausted(f"batch_size: batches in flight hold {self.open_files} "
+                                    f"episode files; {len(ids)} more would pass "
+                                    f"{self.config.max_sample_files} (--max-sample-files)")
+        fds = []
+        try:
+            for episode_id in ids:
+                fds.append(os.open(self.dir.episode_path(int(episode_id)), os.O_RDONLY))
+        except OSError as e:
+            for fd in fds:
+                os.close(fd)
+            raise disk_error("sample: opening episode files", e) from e
+        self.open_files += len(fds)
+        return fds
 
-    def _wait_until_allowed(self, deadline, is_active) -> None:
-        if not self.limiter.enabled and not self.index.entries:
-            raise FailedPrecondition("the buffer is empty; insert episodes before sampling")
-        while reason := self.limiter.blocked_reason(self.index.num_steps,
-                                                    self.counters["steps_received"],
-                                                    self.counters["steps_sampled"]):
-            if self.closing or not is_active():
-                raise Unavailable(f"sampling stopped while waiting: {reason}")
-            remaining = None if deadline is None else deadline - time.monotonic()
-            if remaining is not None and remaining <= 0:
-                raise DeadlineExceeded(f"rate limiter: {reason}")
-            self.lock.wait(0.2 if remaining is None else min(remaining, 0.2))
+    def _close_episodes(self, fds: list[int]) -> None:
+        for fd in fds:
+            os.close(fd)
+        with self.lock:
+            self.open_files -= len(fds)
+
+    def _check_fits(self, batch_size: int, length: int, message_bytes: int) -> None:
+        specs = batch_specs(self.signature, length)
+        if wire.max_rows_per_message(specs, message_bytes) == 0:
+            size = wire.sample_message_bytes(specs, 1)
+            raise ResourceExhausted(f"sequence_length: one sequence of {length} steps needs a "
+                                    f"{size}-byte message, over the {message_bytes}-byte limit")
+        total = batch_size * self.sequence_bytes(length)
+        if total > self.config.max_batch_bytes:
+            raise ResourceExhausted(f"batch_size: {batch_size} sequences of {length} steps are "
+                                    f"{total} bytes, over {self.config.max_batch_bytes} "
+                                    "(--max-batch-mb)")
 
     def _draw(self) -> tuple[Catalog, Callable]:
         if self._draw_cache is None or self._draw_cache[0] != self.index.version:
@@ -281,11 +429,13 @@ class ReplayBuffer:
         return length * (sum(spec.row_bytes() for spec in signature.values()) + 1) if signature else 0
 
     def _layout(self, steps: int) -> EpisodeLayout:
-        return _layout(tuple(self.signature.items()), steps)
+        return episode_layout(self.signature, steps)
 
     # ----- info and snapshots
 
-    def info(self, group_by: str = "") -> dict:
+    def info(self, group_by: str = "", max_group_bytes: int = 1 << 20) -> dict:
+        """Counts and settings; with `group_by`, per-value counts of that metadata key, the
+        groups with the most steps first, up to about `max_group_bytes` of keys."""
         with self.lock:
             info = {
                 "num_episodes": len(self.index), "num_steps": self.index.num_steps,
@@ -294,40 +444,89 @@ class ReplayBuffer:
                 "samples_per_insert": self.config.samples_per_insert,
                 "signature": dict(self.signature or {}),
                 **{k: v for k, v in self.counters.items() if k != "next_id"},
-                "episodes_by_group": {}, "steps_by_group": {},
+                "metadata_bytes": sum(len(k.encode()) + len(v.encode())
+                                      for e in self.index.entries.values()
+                                      for k, v in e.metadata.items()),
             }
+            episodes, steps = Counter(), Counter()
             if group_by:
-                episodes, steps = Counter(), Counter()
                 for entry in self.index.entries.values():
                     value = entry.metadata.get(group_by, "")
                     episodes[value] += 1
                     steps[value] += entry.steps
-                info.update(episodes_by_group=dict(episodes), steps_by_group=dict(steps))
+        groups, size = [], 0
+        for value, count in steps.most_common():
+            size += 2 * (len(value.encode()) + 16)  # both maps: key, value, framing
+            if size > max_group_bytes:
+                break
+            groups.append(value)
+        info.update(episodes_by_group={g: episodes[g] for g in groups},
+                    steps_by_group={g: steps[g] for g in groups},
+                    groups_omitted=len(steps) - len(groups))
         return info
 
+    def limits(self) -> dict[str, int]:
+        signature = self.signature or {}
+        capacity = self.capacity_bytes(signature)
+        return {"max_sample_rows": self.config.max_sample_rows,
+                "max_batch_bytes": self.config.max_batch_bytes,
+                "max_metadata_keys": self.config.max_metadata_keys,
+                "max_metadata_bytes": self.config.max_metadata_bytes,
+                "max_stream_bytes": int(self.config.stage_factor * capacity),
+                "max_staged_bytes": int(2 * self.config.stage_factor * capacity),
+                "dedup_window": self.config.dedup_window}
+
     def checkpoint(self) -> Path:
-        """Writes snapshot.json; sampling waits only while the index is copied."""
+        """Starts a new journal and writes snapshot.json naming it. Sampling waits only while
+        the index is copied; any I/O error leaves the previous snapshot and journals in use."""
         with self._checkpoint_lock:
-            with self.lock:
-                state = {
-                    "signature": signature_json(self.signature) if self.signature else None,
-                    "entries": [e.to_json() for e in self.index.entries.values()],
-                    "counters": dict(self.counters),
-                    "admission": self.admission.state(),
-                }
+            with self.commit_lock:
+                self._check_not_failed()
+                seq = self._journal_seq + 1
+                try:
+                    journal = Journal(self.dir.journal_path(seq))
+                except OSError as e:
+                    raise disk_error("checkpoint: creating a new journal", e) from e
+                with self.lock:
+                    state = {
+                        "signature": signature_json(self.signature) if self.signature else None,
+                        "entries": [e.to_json() for e in self.index.entries.values()],
+                        "counters": dict(self.counters),
+                        "admission": self.admission.state(),
+                        "inserts": [[i, *counts] for i, counts in self.inserts.items()],
+                    }
                 self.journal.close()
-                self._journal_seq += 1
-                self.journal = Journal(self.dir.journal_path(self._journal_seq))
-            write_json_atomic(self.dir.snapshot_path, {"journal_seq": self._journal_seq, **state})
-            self.dir.drop_journals_before(self._journal_seq)
+                self.journal, self._journal_seq = journal, seq
+            try:  # on failure the old snapshot plus both journals still restore everything
+                write_json_atomic(self.dir.snapshot_path, {"journal_seq": seq, **state})
+            except OSError as e:
+                raise disk_error("checkpoint: writing snapshot.json", e) from e
+            self.dir.drop_journals_before(seq)
         return self.dir.snapshot_path
 
-    def close(self) -> None:
+    def _check_not_failed(self) -> None:
+        if self.failed:
+            raise Unavailable(f"the server has stopped writing: {self.failed}")
+
+    def begin_closing(self) -> None:
+        """No new insert streams or batches from now on; waiting samplers are woken."""
         with self.lock:
             self.closing = True
-            self.lock.notify_all()
-        self.checkpoint()
-        self.journal.close()
+        self._changed()
+
+    def close(self) -> None:
+        """Stops sampling and inserts and writes a final snapshot (raises if it cannot)."""
+        self.begin_closing()
+        try:
+            self.checkpoint()
+        finally:
+            self.journal.close()
+
+
+def batch_specs(signature: Signature, length: int) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """Each sampled field's dtype and [L, ...] shape, `valid` included."""
+    specs = {n: (s.dtype, (length, *s.shape)) for n, s in signature.items()}
+    return {**specs, VALID_FIELD: ("bool", (length,))}
 
 
 @dataclass
@@ -336,15 +535,14 @@ class SampledRows:
 
     signature: Signature
     length: int
-    fds: list[int]
+    fds: list[int]  # per row (rows of one episode share an fd)
     layouts: list[EpisodeLayout]
     starts: list[int]
     steps: list[int]
+    release: Callable[[], None]
 
     def specs(self) -> dict[str, tuple[str, tuple[int, ...]]]:
-        """Each output field's dtype and [L, ...] shape, `valid` included."""
-        specs = {n: (s.dtype, (self.length, *s.shape)) for n, s in self.signature.items()}
-        return {**specs, VALID_FIELD: ("bool", (self.length,))}
+        return batch_specs(self.signature, self.length)
 
     def read(self, first: int, out: dict[str, np.ndarray]) -> None:
         """Fills out[name][i] ([L, ...]) with row first + i; zero padding past an episode's end."""
@@ -367,61 +565,7 @@ class SampledRows:
         return out
 
     def close(self) -> None:
-        for fd in self.fds:
-            os.close(fd)
-        self.fds = []
-
-
-class InsertStream:
-    """The episodes of one InsertEpisodes call, staged in incoming/ until `commit`."""
-
-    def __init__(self, buffer: ReplayBuffer):
-        self.buffer = buffer
-        self.signature = buffer.signature
-        self.staged: list[StagedEpisode] = []
-
-    def add(self, fields: dict[str, np.ndarray], metadata: dict[str, str], score: float,
-            where: str) -> None:
-        config = self.buffer.config
-        steps = check_episode(fields, self.signature, where, config.allow_nonfinite)
-        if steps > config.capacity_steps:
-            raise InvalidArgument(f"{where}: T = {steps} exceeds capacity_steps "
-                                  f"{config.capacity_steps}, so it could never be stored")
-        if not np.isfinite(score) or (config.sampling == "uncertainty" and score < 0):
-            raise InvalidArgument(f"{where}.score: must be finite"
-                                  + (" and >= 0 for uncertainty sampling"
-                                     if config.sampling == "uncertainty" else "")
-                                  + f", got {score}")
-        signature = self.signature or signature_of(fields)
-        self.buffer._check_fields_read(signature)
-        embedder = self.buffer._embedder(signature)
-        reward = fields.get(config.reward_field)
-        entry = Entry(id=-1, steps=steps, metadata=dict(metadata), score=float(score),
-                      ret=float(np.sum(reward, dtype=np.float64)) if reward is not None else 0.0,
-                      embedding=embedder(fields[config.coverage_field]) if embedder else None)
-        path = self.buffer.dir.incoming / f"{uuid.uuid4().hex}.tmp"
-        write_episode(path, fields, signature, _layout(tuple(signature.items()), steps),
-                      fsync=config.fsync)
-        self.signature = signature
-        self.staged.append(StagedEpisode(path, entry))
-
-    def commit(self) -> tuple[int, int]:
-        """(episodes received, episodes of them still stored); durable when it returns."""
-        if not self.staged:
-            return 0, 0
-        return len(self.staged), self.buffer._commit(self.staged, self.signature)
-
-    def discard(self) -> None:
-        for item in self.staged:
-            item.path.unlink(missing_ok=True)
-        self.staged.clear()
-
-
-@functools.lru_cache(maxsize=4096)
-def _layout(signature_items: tuple, steps: int) -> EpisodeLayout:
-    return EpisodeLayout(dict(signature_items), steps)
-
-
-@functools.lru_cache(maxsize=8)
-def _embedder(shape: tuple[int, ...], seed: int) -> EpisodeEmbedder:
-    return EpisodeEmbedder(shape, seed)
+        """Closes the batch's files (idempotent)."""
+        if self.fds:
+            self.fds = []
+            self.release()

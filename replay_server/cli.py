@@ -3,6 +3,7 @@
 import argparse
 import logging
 import os
+import resource
 import select
 import signal
 import sys
@@ -12,6 +13,7 @@ from pathlib import Path
 
 from replay_server.admission import ADMISSIONS
 from replay_server.buffer import BufferConfig, ReplayBuffer
+from replay_server.errors import ReplayError
 from replay_server.sampling import SAMPLINGS
 from replay_server.service import ReplayServer, ServerOptions
 from replay_server.tensors import parse_field_spec
@@ -47,11 +49,28 @@ def build_parser() -> argparse.ArgumentParser:
                    help="inserts between automatic snapshots")
     p.add_argument("--auth-token", default=os.environ.get(TOKEN_ENV),
                    help=f"require 'authorization: Bearer TOKEN' (default: ${TOKEN_ENV})")
+    p.add_argument("--auth-token-file", type=Path,
+                   help="read the token from this file (keeps it out of the command line)")
     p.add_argument("--tls-cert", type=Path, help="PEM certificate chain (with --tls-key)")
     p.add_argument("--tls-key", type=Path, help="PEM private key (with --tls-cert)")
     p.add_argument("--max-message-mb", type=float, default=16.0,
                    help="largest gRPC message either way")
-    p.add_argument("--workers", type=int, default=16, help="gRPC handler threads")
+    p.add_argument("--workers", type=int, default=8,
+                   help="threads for blocking work, per pool (inserts; samples)")
+    p.add_argument("--max-concurrent-rpcs", type=int, default=1024,
+                   help="RPCs in progress at once; more get RESOURCE_EXHAUSTED")
+    p.add_argument("--max-sample-rows", type=int, default=4096, help="largest batch_size")
+    p.add_argument("--max-batch-mb", type=float, default=1024.0,
+                   help="largest batch (batch_size x sequence bytes), in MiB")
+    p.add_argument("--max-sample-files", type=int, default=4096,
+                   help="episode files open at once for batches in flight")
+    p.add_argument("--max-metadata-keys", type=int, default=32, help="metadata keys per episode")
+    p.add_argument("--max-metadata-bytes", type=int, default=4096,
+                   help="metadata bytes (keys and values) per episode")
+    p.add_argument("--stage-factor", type=float, default=2.0,
+                   help="a stream stages at most this x the capacity in bytes (+ one episode)")
+    p.add_argument("--dedup-window", type=int, default=10_000,
+                   help="insert ids remembered for exactly-once retries")
     p.add_argument("--grace", type=float, default=10.0, help="seconds to drain on SIGTERM")
     p.add_argument("--stop-with-parent", action="store_true",
                    help="stop (draining as on SIGTERM) when the process that started it exits")
@@ -76,11 +95,14 @@ def main(argv: list[str] | None = None) -> None:
     if bool(args.tls_cert) != bool(args.tls_key):
         parser.error("--tls-cert and --tls-key go together")
     for flag, value in (("--port", 0 <= args.port <= 65535), ("--workers", args.workers > 0),
-                        ("--max-message-mb", args.max_message_mb > 0),
+                        ("--max-message-mb", 0 < args.max_message_mb <= 2047),
+                        ("--max-batch-mb", args.max_batch_mb > 0),
+                        ("--max-concurrent-rpcs", args.max_concurrent_rpcs > 0),
                         ("--status-interval", args.status_interval > 0)):
         if not value:
             parser.error(f"{flag}: invalid value")
     try:
+        token = _auth_token(args)
         signature = dict(parse_field_spec(s) for s in args.field) or None
         tls = [path.read_bytes() for path in (args.tls_cert, args.tls_key)] if args.tls_cert else [None, None]
         config = BufferConfig(
@@ -89,12 +111,17 @@ def main(argv: list[str] | None = None) -> None:
             reward_temperature=args.reward_temperature, reward_field=args.reward_field,
             coverage_field=args.coverage_field, samples_per_insert=args.samples_per_insert,
             min_steps=args.min_steps, fsync=args.fsync, allow_nonfinite=args.allow_nonfinite,
-            snapshot_every=args.snapshot_every, signature=signature)
+            snapshot_every=args.snapshot_every, max_sample_rows=args.max_sample_rows,
+            max_batch_bytes=int(args.max_batch_mb * 2**20),
+            max_metadata_keys=args.max_metadata_keys, max_metadata_bytes=args.max_metadata_bytes,
+            stage_factor=args.stage_factor, dedup_window=args.dedup_window,
+            max_sample_files=args.max_sample_files, signature=signature)
+        _raise_open_files_limit(args.max_sample_files)
         buffer = ReplayBuffer(config, args.data_dir)
         server = ReplayServer(buffer, ServerOptions(
             host=args.host, port=args.port, max_message_bytes=int(args.max_message_mb * 2**20),
-            workers=args.workers, auth_token=args.auth_token, tls_cert=tls[0], tls_key=tls[1],
-            seed=args.seed))
+            workers=args.workers, max_concurrent_rpcs=args.max_concurrent_rpcs, auth_token=token,
+            tls_cert=tls[0], tls_key=tls[1], seed=args.seed))
     except (ValueError, OSError) as e:
         parser.error(_flag(str(e)))
     if args.stop_with_parent:
@@ -104,8 +131,40 @@ def main(argv: list[str] | None = None) -> None:
              args.sampling, args.capacity_steps, args.data_dir)
     _report_until(stop, buffer, args.status_interval)
     log.info("shutting down: draining for up to %.0f s", args.grace)
-    server.stop(args.grace)
+    try:
+        server.stop(args.grace)
+    except ReplayError as e:
+        log.error("the final snapshot failed (%s); the journal holds every acknowledged "
+                  "episode and the next start replays it", e)
+        sys.exit(1)
     log.info("stopped cleanly")
+
+
+def _auth_token(args) -> str | None:
+    """The token from --auth-token-file or --auth-token/$REPLAY_AUTH_TOKEN; an empty one is
+    refused (it would silently turn authentication off)."""
+    if args.auth_token_file and args.auth_token is not None:
+        raise ValueError(f"auth_token_file: give either it or --auth-token/${TOKEN_ENV}, not both")
+    if args.auth_token_file:
+        token, source = args.auth_token_file.read_text().strip(), "auth_token_file"
+    else:
+        token, source = args.auth_token, "auth_token"
+    if token is not None and not token.strip():
+        raise ValueError(f"{source}: the token is empty (unset {TOKEN_ENV} to run without "
+                         "authentication)")
+    return token
+
+
+def _raise_open_files_limit(sample_files: int) -> None:
+    """Lifts the soft open-files limit to the hard one; refuses a --max-sample-files that would
+    leave too few for inserts, journals and sockets."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft < hard:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+        soft = hard
+    if sample_files > soft // 2:
+        raise ValueError(f"max_sample_files: {sample_files} is over half the open-files limit "
+                         f"({soft}); lower it or raise the limit (ulimit -n)")
 
 
 class StopSignal:

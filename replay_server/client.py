@@ -9,6 +9,7 @@
 import queue
 import threading
 import time
+import uuid
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,13 +26,14 @@ from replay_server.tensors import FieldSpec
 REQUEST_BYTES = 1 << 20  # episodes are packed into insert messages of about this size
 _SCALAR_INFO = ("num_episodes", "num_steps", "capacity_steps", "admission", "sampling",
                 "episodes_received", "steps_received", "steps_sampled", "batches_sampled",
-                "samples_per_insert")
+                "samples_per_insert", "groups_omitted", "metadata_bytes")
 
 
 @dataclass(frozen=True)
 class InsertResult:
     received: int
     admitted: int
+    duplicate: bool = False  # an earlier attempt with this insert_id was committed
 
 
 class ReplayClient:
@@ -87,8 +89,11 @@ class ReplayClient:
 
     def insert(self, episodes: Sequence[Mapping[str, np.ndarray]],
                metadata: Mapping[str, str] | Sequence[Mapping[str, str]] | None = None,
-               scores: Sequence[float] | None = None, timeout: float | None = None) -> InsertResult:
-        """Inserts episodes (dicts of arrays [T, ...]) in one all-or-nothing stream."""
+               scores: Sequence[float] | None = None, timeout: float | None = None,
+               insert_id: str | None = None) -> InsertResult:
+        """Inserts episodes (dicts of arrays [T, ...]) in one all-or-nothing stream, exactly
+        once: every attempt carries the same insert_id (a fresh one unless given; pass your
+        own to retry across calls, e.g. after a DEADLINE_EXCEEDED)."""
         episodes = list(episodes)
         if metadata is None or isinstance(metadata, Mapping):
             metadata = [metadata or {}] * len(episodes)
@@ -96,11 +101,13 @@ class ReplayClient:
         if not len(metadata) == len(scores) == len(episodes):
             raise ValueError(f"metadata ({len(metadata)}) and scores ({len(scores)}) need one "
                              f"entry per episode ({len(episodes)})")
+        insert_id = insert_id or uuid.uuid4().hex
         # A retry needs a fresh request stream, so the call is rebuilt on each attempt.
         response = self._call(
-            lambda **kw: self._insert_rpc(_requests(episodes, metadata, scores), **kw),
+            lambda **kw: self._insert_rpc(_requests(episodes, metadata, scores, insert_id), **kw),
             timeout=timeout)
-        return InsertResult(response.episodes_received, response.episodes_admitted)
+        return InsertResult(response.episodes_received, response.episodes_admitted,
+                            response.duplicate)
 
     def sample(self, batch_size: int, sequence_length: int, num_batches: int = 0,
                prefetch: int = 4, timeout_seconds: float = 0.0,
@@ -117,6 +124,8 @@ class ReplayClient:
         info["signature"] = {s.name: FieldSpec(s.dtype, tuple(s.shape)) for s in response.signature}
         info["episodes_by_group"] = dict(response.episodes_by_group)
         info["steps_by_group"] = dict(response.steps_by_group)
+        info["limits"] = {f.name: getattr(response.limits, f.name)
+                          for f in response.limits.DESCRIPTOR.fields}
         return info
 
     def checkpoint(self) -> str:
@@ -132,19 +141,20 @@ class ReplayClient:
         self.close()
 
 
-def _requests(episodes, metadata, scores) -> Iterator[bytes]:
+def _requests(episodes, metadata, scores, insert_id: str) -> Iterator[bytes]:
     """Encodes lazily, so encoding overlaps sending; episodes are grouped into requests of
-    about REQUEST_BYTES (a large episode goes alone)."""
-    group, size = [], 0
+    about REQUEST_BYTES (a large episode goes alone); the first carries the insert_id."""
+    group, size, first = [], 0, True
     for fields, meta, score in zip(episodes, metadata, scores):
-        nbytes = sum(np.asarray(a).nbytes for a in fields.values())
+        parts = wire.encode_episode({k: np.asarray(v) for k, v in fields.items()}, meta, score)
+        nbytes = sum(len(p) for p in parts)
         if group and size + nbytes > REQUEST_BYTES:
-            yield wire.encode_insert_request(group)
-            group, size = [], 0
-        group.append(wire.encode_episode({k: np.asarray(v) for k, v in fields.items()}, meta, score))
+            yield wire.encode_insert_request(group, insert_id if first else "")
+            group, size, first = [], 0, False
+        group.append(parts)
         size += nbytes
     if group:
-        yield wire.encode_insert_request(group)
+        yield wire.encode_insert_request(group, insert_id if first else "")
 
 
 class BatchIterator:

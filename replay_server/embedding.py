@@ -10,7 +10,11 @@ The paper embeds the 64x64 RGB sequence with a ConvLSTM (64 filters, 3x3) and
 keeps the whole final cell state (64x64x64 floats, 1 MiB per episode). This
 module keeps the idea but shrinks it: frames are average-pooled to ~16x16, the
 cell has 32 channels, and its final state is pooled to 4x4, giving 512 floats.
-Non-image fields go through a small random MLP instead (128 floats).
+Non-image fields go through a small random MLP instead (128 floats); a field
+of over 4096 numbers per step is first averaged over runs of consecutive
+elements down to at most 4096, so the weights stay under 5 MB whatever its size.
+Both paths convert an episode to float32 a chunk of steps at a time (~16 MB),
+so their memory does not grow with T times the field size.
 
 Measured on one core of a 2-core AMD EPYC VM (OPENBLAS_NUM_THREADS=1), T=100:
 64x64x3 uint8 images ~118 ms (~95 ms with both cores), 7x7x3 uint8 symbolic
@@ -25,12 +29,16 @@ Outputs are bit-identical for the same seed and input on the same machine and
 numpy build; a different BLAS kernel (another CPU) may change the last bits.
 """
 
+from collections.abc import Iterator
+
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 _HIDDEN = 32  # ConvLSTM cell channels
 _POOLED = 4  # final cell state is pooled to _POOLED x _POOLED
 _MLP_SIZES = (256, 64)
+_MLP_MAX_INPUTS = 4096  # per-step numbers the MLP sees; larger fields are block-averaged
+_CHUNK_BYTES = 16 << 20  # float32 working memory per chunk of steps
 _EPS = 1e-12
 
 
@@ -77,7 +85,7 @@ class EpisodeEmbedder:
         if self.is_image:
             height, width, channels = fs
             self._pool = (max(1, height // 16), max(1, width // 16))
-            pooled_h, pooled_w = height // self._pool[0], width // self._pool[1]
+            self._pooled = pooled_h, pooled_w = height // self._pool[0], width // self._pool[1]
             self._out_pool = (pooled_h // _POOLED, pooled_w // _POOLED)
             # One kernel per gate (input, forget, output, candidate): four
             # [9K, 32] matmuls run ~2.5x faster than one [9K, 128] one under
@@ -88,10 +96,18 @@ class EpisodeEmbedder:
             self._w_h = [self._normal(rng, 9 * _HIDDEN, _HIDDEN) for _ in range(4)]
             self._bias = [0.0, 1.0, 0.0, 0.0]  # forget gate starts mostly open
             self.dim = _POOLED * _POOLED * _HIDDEN
+            patches_and_gates = pooled_h * pooled_w * (9 * channels + 4 * _HIDDEN)
+            floats_per_step = height * width * channels + patches_and_gates
         else:
-            sizes = (int(np.prod(fs)), *_MLP_SIZES)
+            size = int(np.prod(fs))
+            self._block = max(1, -(-size // _MLP_MAX_INPUTS))  # 1: no averaging
+            self._block_starts = np.arange(0, size, self._block)
+            self._block_sizes = np.diff(self._block_starts, append=size).astype(np.float32)
+            sizes = (len(self._block_starts), *_MLP_SIZES)
             self._mlp = [self._normal(rng, n_in, n_out) for n_in, n_out in zip(sizes, sizes[1:])]
             self.dim = 2 * _MLP_SIZES[-1]
+            floats_per_step = size + sum(sizes)
+        self._chunk_steps = max(1, _CHUNK_BYTES // (4 * floats_per_step))
 
     @staticmethod
     def _normal(rng: np.random.Generator, fan_in: int, fan_out: int) -> np.ndarray:
@@ -106,34 +122,47 @@ class EpisodeEmbedder:
             )
         return self._convlstm(episode) if self.is_image else self._mlp_features(episode)
 
+    def _chunks(self, episode: np.ndarray) -> Iterator[np.ndarray]:
+        return (episode[start:start + self._chunk_steps]
+                for start in range(0, len(episode), self._chunk_steps))
+
     def _convlstm(self, episode: np.ndarray) -> np.ndarray:
-        frames = episode.astype(np.float32)
-        if episode.dtype == np.uint8:
-            frames /= 255.0
-        frames = _avg_pool(frames, *self._pool)
-        steps, h, w, _ = frames.shape
-        # The input part of every gate pre-activation does not depend on the
-        # recurrent state, so it is computed for all steps at once.
-        x_patches = _patches3x3(np.pad(frames, [(0, 0), (1, 1), (1, 1), (0, 0)]))
-        x_gates = [
-            (x_patches @ k + b).reshape(steps, h * w, _HIDDEN) for k, b in zip(self._w_x, self._bias)
-        ]
+        h, w = self._pooled
         # The hidden state lives inside a zero border, which is the 'same' padding.
         padded_hidden = np.zeros((h + 2, w + 2, _HIDDEN), np.float32)
         cell = np.zeros((h * w, _HIDDEN), np.float32)
-        for t in range(steps):
-            h_patches = _patches3x3(padded_hidden)
-            i, f, o, g = (x_gate[t] + h_patches @ k for x_gate, k in zip(x_gates, self._w_h))
-            cell = _sigmoid(f) * cell + _sigmoid(i) * np.tanh(g)
-            padded_hidden[1:-1, 1:-1] = (_sigmoid(o) * np.tanh(cell)).reshape(h, w, _HIDDEN)
+        for chunk in self._chunks(episode):
+            frames = chunk.astype(np.float32)
+            if chunk.dtype == np.uint8:
+                frames /= 255.0
+            frames = _avg_pool(frames, *self._pool)
+            steps = len(frames)
+            # The input part of every gate pre-activation does not depend on the
+            # recurrent state, so it is computed for a whole chunk of steps at once.
+            x_patches = _patches3x3(np.pad(frames, [(0, 0), (1, 1), (1, 1), (0, 0)]))
+            x_gates = [(x_patches @ k + b).reshape(steps, h * w, _HIDDEN)
+                       for k, b in zip(self._w_x, self._bias)]
+            for t in range(steps):
+                h_patches = _patches3x3(padded_hidden)
+                i, f, o, g = (x_gate[t] + h_patches @ k for x_gate, k in zip(x_gates, self._w_h))
+                cell = _sigmoid(f) * cell + _sigmoid(i) * np.tanh(g)
+                padded_hidden[1:-1, 1:-1] = (_sigmoid(o) * np.tanh(cell)).reshape(h, w, _HIDDEN)
         ph, pw = self._out_pool
         cell = cell.reshape(h, w, _HIDDEN)[: _POOLED * ph, : _POOLED * pw]
         return _l2_normalise(_avg_pool(cell, ph, pw).ravel())
 
     def _mlp_features(self, episode: np.ndarray) -> np.ndarray:
-        features = episode.reshape(len(episode), -1).astype(np.float32)
-        for weights in self._mlp:
-            features = np.tanh(features @ weights)
+        per_step = []
+        for chunk in self._chunks(episode.reshape(len(episode), -1)):
+            if self._block == 1:
+                features = chunk.astype(np.float32)
+            else:
+                blocks = np.add.reduceat(chunk, self._block_starts, axis=1, dtype=np.float32)
+                features = blocks / self._block_sizes
+            for weights in self._mlp:
+                features = np.tanh(features @ weights)
+            per_step.append(features)
+        features = np.concatenate(per_step)
         # Mean summarises the whole episode; the last step keeps some notion
         # of where it ended up, which a mean alone would blur away.
         return _l2_normalise(np.concatenate([features.mean(axis=0), features[-1]]))

@@ -15,12 +15,15 @@ class Entry:
     ret: float           # sum of the reward field, for reward sampling
     key: float = 0.0     # the admission rule's number: reservoir key, coverage priority
     embedding: np.ndarray | None = field(default=None, repr=False)  # coverage only
+    provisional: bool = False  # coverage: key compared with too few episodes, to be recomputed
 
     def to_json(self) -> dict:
         data = {"id": self.id, "steps": self.steps, "metadata": self.metadata,
                 "score": self.score, "ret": self.ret, "key": self.key}
         if self.embedding is not None:
             data["embedding"] = base64.b64encode(self.embedding.astype("<f4").tobytes()).decode()
+        if self.provisional:
+            data["provisional"] = True
         return data
 
     @classmethod
@@ -29,16 +32,24 @@ class Entry:
         if embedding is not None:
             embedding = np.frombuffer(base64.b64decode(embedding), "<f4").astype(np.float32)
         return cls(data["id"], data["steps"], data["metadata"], data["score"], data["ret"],
-                   data["key"], embedding)
+                   data["key"], embedding, data.get("provisional", False))
+
+
+class UndoPoint:
+    """The changes an `Index` made since `Index.undo_point`, newest last."""
+
+    def __init__(self):
+        self.changes: list[tuple[bool, Entry]] = []  # (added, entry)
 
 
 class Index:
-    """Stored entries in arrival order, with their total steps."""
+    """Stored entries in arrival (= ascending id) order, with their total steps."""
 
     def __init__(self):
         self.entries: dict[int, Entry] = {}
         self.num_steps = 0
         self.version = 0  # bumped on every change, so samplers can cache derived arrays
+        self._undo: UndoPoint | None = None
 
     def __len__(self) -> int:
         return len(self.entries)
@@ -47,9 +58,46 @@ class Index:
         self.entries[entry.id] = entry
         self.num_steps += entry.steps
         self.version += 1
+        if self._undo is not None:
+            self._undo.changes.append((True, entry))
 
     def remove(self, episode_id: int) -> Entry:
         entry = self.entries.pop(episode_id)
         self.num_steps -= entry.steps
         self.version += 1
+        if self._undo is not None:
+            self._undo.changes.append((False, entry))
         return entry
+
+    def undo_point(self) -> UndoPoint:
+        """Starts recording changes so that `rollback` can undo them; O(1).
+
+        Only the latest undo point can be rolled back to; the recorded changes (the
+        entries removed since, with their embeddings) are held until the next one.
+        """
+        self._undo = UndoPoint()
+        return self._undo
+
+    def rollback(self, point: UndoPoint) -> None:
+        """Puts the entries, their order and num_steps back as they were at `point`; O(N).
+
+        The version still moves forward: an array cached for a version reached
+        after `point` must not be taken for the restored entries.
+        """
+        if point is not self._undo:
+            raise ValueError("not the latest undo point")
+        reinserted = False
+        for added, entry in reversed(point.changes):
+            if added:
+                del self.entries[entry.id]
+                self.num_steps -= entry.steps
+            else:
+                self.entries[entry.id] = entry
+                self.num_steps += entry.steps
+                reinserted = True
+        if reinserted:  # put back at the end: restore ascending id order
+            ordered = sorted(self.entries.items())
+            self.entries.clear()
+            self.entries.update(ordered)
+        point.changes.clear()
+        self.version += 1

@@ -24,7 +24,11 @@ class Catalog:
 
 
 def draw_weighted(weights: np.ndarray) -> Draw:
-    cumulative = np.cumsum(weights, dtype=np.float64)
+    """Draws positions in proportion to finite weights >= 0; uniformly while all are 0."""
+    weights = np.asarray(weights, np.float64)
+    largest = weights.max(initial=0.0)
+    # Scaled to at most 1 each, the weights cannot overflow the cumulative sum.
+    cumulative = np.cumsum(weights / largest if largest > 0 else np.ones_like(weights))
 
     def draw(rng, count):
         u = rng.random(count) * cumulative[-1]
@@ -85,8 +89,11 @@ class Reward:
         self.temperature = temperature
 
     def prepare(self, catalog):
-        logits = catalog.ret / self.temperature
-        return draw_weighted(np.exp(logits - logits.max()))
+        # Halves differ by at most the largest finite float, and a quotient too large to hold
+        # is a weight of exp(-inf) = 0 anyway: finite weights for any finite returns.
+        with np.errstate(over="ignore"):
+            logits = (catalog.ret / 2 - catalog.ret.max() / 2) / self.temperature * 2
+        return draw_weighted(np.exp(logits))
 
 
 class Uncertainty:
@@ -96,8 +103,7 @@ class Uncertainty:
     name = "uncertainty"
 
     def prepare(self, catalog):
-        score = np.maximum(catalog.score, 0)  # negative scores can only predate this rule
-        return draw_weighted(score if score.sum() > 0 else np.ones_like(score))
+        return draw_weighted(np.maximum(catalog.score, 0))  # negative scores can only predate this rule
 
 
 SAMPLINGS = {rule.name: rule for rule in (Uniform, Recent, Reward, Uncertainty)}

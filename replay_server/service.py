@@ -1,8 +1,20 @@
-"""The gRPC face of the buffer: ReplayService, auth, health and reflection."""
+"""The gRPC face of the buffer (grpc.aio): ReplayService, auth, health and reflection.
 
+The RPCs run as coroutines on one event loop thread; their blocking work
+(decoding, disk writes, commits, reads) runs in two small thread pools, one for
+inserts and checkpoints, one for sampling and GetInfo, so a burst of commits
+waiting on fsync never delays a sample and the reverse. A sampler waiting on
+the rate limiter waits on an asyncio event, holding no thread: any number of
+them leave inserts, GetInfo, Checkpoint and health served.
+"""
+
+import asyncio
 import functools
 import hmac
 import itertools
+import logging
+import math
+import threading
 import time
 from concurrent import futures
 from dataclasses import dataclass
@@ -10,80 +22,170 @@ from dataclasses import dataclass
 import grpc
 import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from google.protobuf.message import DecodeError
 from grpc_reflection.v1alpha import reflection
 
 from replay_server import wire
 from replay_server.buffer import ReplayBuffer, SampledRows
-from replay_server.errors import InvalidArgument, ReplayError
-from replay_server.proto import replay_pb2, replay_pb2_grpc
+from replay_server.errors import DeadlineExceeded, InvalidArgument, ReplayError, Unavailable
+from replay_server.proto import replay_pb2
+from replay_server.staging import InsertStream
 from replay_server.tensors import to_array
 
+log = logging.getLogger("replay_server")
 DEFAULT_CHUNK_BYTES = 1 << 20
+_WAIT_POLL = 1.0  # seconds between checks of a waiting sampler's deadline and cancellation
 
 
-class ReplayServicer(replay_pb2_grpc.ReplayServiceServicer):
-    def __init__(self, buffer: ReplayBuffer, max_message_bytes: int, seed: int = 0):
+class ReplayServicer:
+    def __init__(self, buffer: ReplayBuffer, max_message_bytes: int, seed: int, workers: int):
         self.buffer = buffer
         self.max_message_bytes = max_message_bytes
         self._streams = itertools.count()
         self._seed = seed
+        self._loop = asyncio.get_running_loop()
+        self._insert_pool = futures.ThreadPoolExecutor(workers, thread_name_prefix="insert")
+        self._sample_pool = futures.ThreadPoolExecutor(workers, thread_name_prefix="sample")
+        self._changed = asyncio.Event()
+        buffer.on_change.append(lambda: self._loop.call_soon_threadsafe(self._wake_samplers))
 
-    def InsertEpisodes(self, request_iterator, context):
+    def _wake_samplers(self) -> None:
+        self._changed.set()
+        self._changed = asyncio.Event()
+
+    async def _insert_work(self, fn, *args):
+        return await self._loop.run_in_executor(self._insert_pool, functools.partial(fn, *args))
+
+    async def _sample_work(self, fn, *args):
+        return await self._loop.run_in_executor(self._sample_pool, functools.partial(fn, *args))
+
+    async def InsertEpisodes(self, request_iterator, context):
         """Requests arrive as raw bytes (see wire.py) and are decoded into zero-copy views."""
+        stream = None
         try:
             stream = self.buffer.insert_stream()
-        except ReplayError as e:
-            context.abort(e.code, str(e))
-        try:
             number = 0
-            for data in request_iterator:
-                for episode in wire.decode_insert_request(data):
-                    where = f"episodes[{number}]"
-                    fields = {name: to_array(t, f"{where}.fields['{name}']")
-                              for name, t in episode.fields.items()}
-                    stream.add(fields, episode.metadata, episode.score, where)
-                    number += 1
-            received, admitted = stream.commit()
-        except ReplayError as e:
-            stream.discard()
-            context.abort(e.code, str(e))
-        except BaseException:
-            stream.discard()
+            async for data in request_iterator:
+                number = await self._insert_work(self._stage, stream, data, number)
+            received, admitted, duplicate = await self._insert_work(stream.commit)
+        except Exception as e:
+            if stream is not None:
+                await self._insert_work(stream.discard)
+            await _abort(context, e)
+        except asyncio.CancelledError:  # the client went away; a commit under way completes
+            if stream is not None:
+                self._insert_pool.submit(stream.discard)
             raise
-        return replay_pb2.InsertEpisodesResponse(episodes_received=received,
-                                                 episodes_admitted=admitted)
+        return replay_pb2.InsertEpisodesResponse(
+            episodes_received=received, episodes_admitted=admitted, duplicate=duplicate)
 
-    def SampleSequences(self, request, context):
+    def _stage(self, stream: InsertStream, data: bytes, number: int) -> int:
+        """Validates and stages one request's episodes; returns the next episode number."""
+        episodes, insert_id = wire.decode_insert_request(data)
+        if insert_id:
+            stream.set_insert_id(insert_id)
+        if stream.insert_id and self.buffer.duplicate_of(stream.insert_id):
+            return number + len(episodes)  # a retry of a committed stream: nothing to stage
+        for episode in episodes:
+            where = f"episodes[{number}]"
+            fields = {name: to_array(t, f"{where}.fields['{name}']")
+                      for name, t in episode.fields.items()}
+            stream.add(fields, episode.metadata, episode.score, where)
+            number += 1
+        return number
+
+    async def SampleSequences(self, data, context):
+        """A coroutine writing to the context, not an async generator: a cancelled call then
+        raises CancelledError at the await, and `finally` closes the batch's files at once."""
         try:
-            yield from self._sample(request, context)
-        except ReplayError as e:
-            context.abort(e.code, str(e))
+            request = _parse(replay_pb2.SampleSequencesRequest, data)
+            limit = self._check_sample_request(request)
+            rng = np.random.default_rng([self._seed, next(self._streams)])
+            batches = range(request.num_batches) if request.num_batches else itertools.count()
+            for batch_index in batches:
+                rows = await self._next_batch(request, rng, limit, context)
+                try:
+                    per_message = wire.max_rows_per_message(rows.specs(), limit)
+                    for start in range(0, request.batch_size, per_message):
+                        await context.write(await self._sample_work(
+                            _chunk, rows, batch_index, start, per_message, request.batch_size))
+                finally:
+                    rows.close()
+        except Exception as e:
+            await _abort(context, e)
 
-    def _sample(self, request, context):
-        for name in ("num_batches", "max_message_bytes", "timeout_seconds"):
+    def _check_sample_request(self, request) -> int:
+        """The request's bounds; returns its message size limit."""
+        for name in ("num_batches", "max_message_bytes"):
             if getattr(request, name) < 0:
                 raise InvalidArgument(f"{name}: must be >= 0, got {getattr(request, name)}")
-        limit = min(request.max_message_bytes or DEFAULT_CHUNK_BYTES, self.max_message_bytes)
-        rng = np.random.default_rng([self._seed, next(self._streams)])
-        batches = range(request.num_batches) if request.num_batches else itertools.count()
-        for batch_index in batches:
-            deadline = _deadline(request.timeout_seconds, context)
-            rows = self.buffer.sample(request.batch_size, request.sequence_length, rng,
-                                      deadline, context.is_active, max_sequence_bytes=limit)
-            try:
-                row_bytes = self.buffer.sequence_bytes(request.sequence_length)
-                yield from _chunks(rows, batch_index, limit, row_bytes)
-            finally:
-                rows.close()
+        if not (math.isfinite(request.timeout_seconds) and request.timeout_seconds >= 0):
+            raise InvalidArgument(f"timeout_seconds: must be finite and >= 0, "
+                                  f"got {request.timeout_seconds}")
+        self.buffer.check_sample_request(request.batch_size, request.sequence_length)
+        return min(request.max_message_bytes or DEFAULT_CHUNK_BYTES, self.max_message_bytes)
 
-    def GetInfo(self, request, context):
-        info = self.buffer.info(request.group_by)
+    async def _next_batch(self, request, rng, limit: int, context) -> SampledRows:
+        """Samples one batch, waiting (on an event, not a thread) while the rate limiter says so."""
+        deadline = _deadline(request.timeout_seconds, context)
+        while True:
+            changed = self._changed  # taken first: a commit after this point wakes the wait
+            rows = await self._sample_work(self.buffer.sample, request.batch_size,
+                                           request.sequence_length, rng, limit)
+            if rows is not None:
+                return rows
+            reason = self.buffer.blocked_reason() or "the rate limiter"
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0:
+                raise DeadlineExceeded(f"rate limiter: {reason}")
+            try:
+                await asyncio.wait_for(changed.wait(), min(remaining or _WAIT_POLL, _WAIT_POLL))
+            except TimeoutError:
+                pass
+            if self.buffer.closing:
+                raise Unavailable(f"sampling stopped while waiting: {reason}")
+
+    async def GetInfo(self, data, context):
+        try:
+            request = _parse(replay_pb2.GetInfoRequest, data)
+            info = await self._sample_work(self.buffer.info, request.group_by,
+                                           self.max_message_bytes // 4)
+        except Exception as e:
+            await _abort(context, e)
         signature = [replay_pb2.FieldSpec(name=name, dtype=spec.dtype, shape=spec.shape)
                      for name, spec in info.pop("signature").items()]
-        return replay_pb2.GetInfoResponse(signature=signature, **info)
+        limits = replay_pb2.ServerLimits(max_message_bytes=self.max_message_bytes,
+                                         **self.buffer.limits())
+        return replay_pb2.GetInfoResponse(signature=signature, limits=limits, **info)
 
-    def Checkpoint(self, request, context):
-        return replay_pb2.CheckpointResponse(path=str(self.buffer.checkpoint()))
+    async def Checkpoint(self, data, context):
+        try:
+            _parse(replay_pb2.CheckpointRequest, data)
+            path = await self._insert_work(self.buffer.checkpoint)
+        except Exception as e:
+            await _abort(context, e)
+        return replay_pb2.CheckpointResponse(path=str(path))
+
+    def shutdown_pools(self) -> None:
+        for pool in (self._insert_pool, self._sample_pool):
+            pool.shutdown(wait=True)
+
+
+def _parse(message_class, data: bytes):
+    """Requests are parsed here, not by gRPC, so a malformed one is INVALID_ARGUMENT."""
+    try:
+        return message_class.FromString(data)
+    except DecodeError as e:
+        raise InvalidArgument(f"request: not a valid {message_class.__name__} ({e})") from None
+
+
+async def _abort(context, error: Exception) -> None:
+    """Answers with the error's status; anything else is a bug: logged, INTERNAL."""
+    if isinstance(error, ReplayError):
+        await context.abort(error.code, str(error))
+    log.exception("unexpected error", exc_info=error)
+    await context.abort(grpc.StatusCode.INTERNAL,
+                        f"internal error ({type(error).__name__}: {error}); see the server log")
 
 
 def _deadline(timeout_seconds: float, context) -> float | None:
@@ -92,57 +194,52 @@ def _deadline(timeout_seconds: float, context) -> float | None:
     return time.monotonic() + min(candidates) if candidates else None
 
 
-def _chunks(rows: SampledRows, batch_index: int, limit: int, row_bytes: int):
-    """Encodes a batch as messages of at most about `limit` bytes, split by rows."""
-    batch_size = len(rows.fds)
-    per_message = max(1, limit // row_bytes)
-    specs = rows.specs()
-    for start in range(0, batch_size, per_message):
-        stop = min(start + per_message, batch_size)
-        yield wire.encode_sample_chunk(specs, stop - start, functools.partial(rows.read, start),
-                                       batch_index, start, stop == batch_size)
+def _chunk(rows: SampledRows, batch_index: int, start: int, per_message: int,
+           batch_size: int) -> bytes:
+    """Rows [start, start + per_message) of a batch as one message (reads from disk)."""
+    stop = min(start + per_message, batch_size)
+    return wire.encode_sample_chunk(rows.specs(), stop - start, functools.partial(rows.read, start),
+                                    batch_index, start, stop == batch_size)
 
 
 def _handlers(servicer: ReplayServicer) -> grpc.GenericRpcHandler:
-    """The service's handlers; the two bulk messages skip protobuf (de)serialisation."""
+    """The service's handlers. Requests arrive as bytes (see `_parse`); the two bulk messages
+    skip protobuf altogether (wire.py)."""
     methods = {
         "InsertEpisodes": grpc.stream_unary_rpc_method_handler(
-            servicer.InsertEpisodes, request_deserializer=None,
+            servicer.InsertEpisodes,
             response_serializer=replay_pb2.InsertEpisodesResponse.SerializeToString),
-        "SampleSequences": grpc.unary_stream_rpc_method_handler(
-            servicer.SampleSequences,
-            request_deserializer=replay_pb2.SampleSequencesRequest.FromString,
-            response_serializer=None),
+        "SampleSequences": grpc.unary_stream_rpc_method_handler(servicer.SampleSequences),
         "GetInfo": grpc.unary_unary_rpc_method_handler(
-            servicer.GetInfo, request_deserializer=replay_pb2.GetInfoRequest.FromString,
-            response_serializer=replay_pb2.GetInfoResponse.SerializeToString),
+            servicer.GetInfo, response_serializer=replay_pb2.GetInfoResponse.SerializeToString),
         "Checkpoint": grpc.unary_unary_rpc_method_handler(
-            servicer.Checkpoint, request_deserializer=replay_pb2.CheckpointRequest.FromString,
+            servicer.Checkpoint,
             response_serializer=replay_pb2.CheckpointResponse.SerializeToString),
     }
     return grpc.method_handlers_generic_handler(wire.SERVICE, methods)
 
 
-class BearerTokenInterceptor(grpc.ServerInterceptor):
+class BearerTokenInterceptor(grpc.aio.ServerInterceptor):
     """Every RPC but the health check needs `authorization: Bearer TOKEN`: health probes from
     orchestrators (Kubernetes, load balancers) carry no credentials."""
 
     def __init__(self, token: str):
         self._expected = f"Bearer {token}".encode()
 
-    def intercept_service(self, continuation, details):
-        handler = continuation(details)
+    async def intercept_service(self, continuation, details):
+        handler = await continuation(details)
         if handler is None or details.method.startswith("/grpc.health.v1.Health/"):
             return handler
-        sent = dict(details.invocation_metadata).get("authorization", "")
+        sent = dict(details.invocation_metadata or ()).get("authorization", "")
         if hmac.compare_digest(sent.encode(), self._expected):
             return handler
         return _denied(handler)
 
 
 def _denied(handler: grpc.RpcMethodHandler) -> grpc.RpcMethodHandler:
-    def deny(request, context):
-        context.abort(grpc.StatusCode.UNAUTHENTICATED, "authorization: missing or wrong bearer token")
+    async def deny(request, context):
+        await context.abort(grpc.StatusCode.UNAUTHENTICATED,
+                            "authorization: missing or wrong bearer token")
 
     kind = {(False, False): grpc.unary_unary_rpc_method_handler,
             (False, True): grpc.unary_stream_rpc_method_handler,
@@ -157,7 +254,8 @@ class ServerOptions:
     host: str = "127.0.0.1"
     port: int = 0
     max_message_bytes: int = 16 << 20
-    workers: int = 16
+    workers: int = 8  # per pool (inserts, samples)
+    max_concurrent_rpcs: int = 1024
     auth_token: str | None = None
     tls_cert: bytes | None = None
     tls_key: bytes | None = None
@@ -165,19 +263,37 @@ class ServerOptions:
 
 
 class ReplayServer:
-    """A started gRPC server around a buffer; `stop` drains it the graceful way."""
+    """A started gRPC server around a buffer, its event loop on a thread of its own;
+    `stop` drains it the graceful way."""
 
     def __init__(self, buffer: ReplayBuffer, options: ServerOptions):
         self.buffer = buffer
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, name="grpc-aio",
+                                        daemon=True)
+        self._thread.start()
+        try:
+            self.port = self._run(self._start(options))
+        except BaseException:
+            self._close_loop()
+            raise
+        buffer.on_failed.append(lambda reason: asyncio.run_coroutine_threadsafe(
+            self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING), self._loop))
+
+    def _run(self, coroutine):
+        return asyncio.run_coroutine_threadsafe(coroutine, self._loop).result()
+
+    async def _start(self, options: ServerOptions) -> int:
         channel_options = [("grpc.max_receive_message_length", options.max_message_bytes),
-                  ("grpc.max_send_message_length", options.max_message_bytes),
-                  ("grpc.so_reuseport", 0)]  # a second server on a busy port must fail, not share
+                           ("grpc.max_send_message_length", options.max_message_bytes),
+                           ("grpc.so_reuseport", 0)]  # a second server on a busy port must fail
         interceptors = [BearerTokenInterceptor(options.auth_token)] if options.auth_token else []
-        self.server = grpc.server(futures.ThreadPoolExecutor(options.workers),
-                                  options=channel_options, interceptors=interceptors)
-        self.server.add_generic_rpc_handlers(
-            (_handlers(ReplayServicer(buffer, options.max_message_bytes, options.seed)),))
-        self.health = health.HealthServicer()
+        self.server = grpc.aio.server(options=channel_options, interceptors=interceptors,
+                                      maximum_concurrent_rpcs=options.max_concurrent_rpcs)
+        self.servicer = ReplayServicer(self.buffer, options.max_message_bytes, options.seed,
+                                       options.workers)
+        self.server.add_generic_rpc_handlers((_handlers(self.servicer),))
+        self.health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         reflection.enable_server_reflection(
             (wire.SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)
@@ -185,20 +301,40 @@ class ReplayServer:
         try:
             if options.tls_cert:
                 credentials = grpc.ssl_server_credentials([(options.tls_key, options.tls_cert)])
-                self.port = self.server.add_secure_port(address, credentials)
+                port = self.server.add_secure_port(address, credentials)
             else:
-                self.port = self.server.add_insecure_port(address)
+                port = self.server.add_insecure_port(address)
         except RuntimeError:
-            self.port = 0
-        if self.port == 0:
+            port = 0
+        if port == 0:
             raise OSError(f"port: cannot bind {address} (in use, or not an address of this host)")
-        self.server.start()
+        await self.server.start()
+        await self._set_health(health_pb2.HealthCheckResponse.SERVING)
+        return port
+
+    async def _set_health(self, status) -> None:
         for name in ("", wire.SERVICE):
-            self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+            await self.health.set(name, status)
+
+    async def _stop(self, grace: float) -> None:
+        await self.health.enter_graceful_shutdown()
+        self.buffer.begin_closing()
+        await self.server.stop(grace)
 
     def stop(self, grace: float) -> None:
-        """NOT_SERVING, refuse new inserts, let in-flight calls finish, snapshot, stop."""
-        self.health.enter_graceful_shutdown()
-        self.buffer.closing = True
-        self.server.stop(grace).wait()
+        """NOT_SERVING, refuse new inserts, let in-flight calls finish, snapshot, stop.
+        Raises ReplayError when the final snapshot cannot be written (the journal still holds
+        every acknowledged episode)."""
+        try:
+            self._run(self._stop(grace))
+            self.servicer.shutdown_pools()
+        finally:
+            self.buffer.on_change.clear()  # they call into the loop, which is closing
+            self.buffer.on_failed.clear()
+            self._close_loop()
         self.buffer.close()
+
+    def _close_loop(self) -> None:
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join()
+        self._loop.close()

@@ -13,8 +13,10 @@ not name (a half-written file, an uncommitted stream, an evicted episode whose
 deletion a crash interrupted) is deleted when the dir is opened, never loaded.
 """
 
+import errno
 import fcntl
 import json
+import logging
 import os
 import struct
 import zlib
@@ -28,6 +30,7 @@ EPISODE_MAGIC = b"CDEPIS01"
 EPISODE_TRAILER = b"CDEPEND1"
 ALIGN = 64
 FRAME = struct.Struct("<II")  # payload length, crc32 of the payload
+log = logging.getLogger("replay_server")
 
 
 def _align(n: int, to: int = ALIGN) -> int:
@@ -59,7 +62,8 @@ class EpisodeLayout:
 
 def write_episode(path: Path, fields: dict[str, np.ndarray], signature: Signature,
                   layout: EpisodeLayout, fsync: bool) -> None:
-    """One writev of header, fields and trailer; fdatasync'd when `fsync`."""
+    """One writev of header, fields and trailer; fdatasync'd when `fsync`. On any error the
+    partial file is removed (best effort: an unreferenced file is deleted on the next start)."""
     head = EPISODE_MAGIC + struct.pack("<I", len(layout.header)) + layout.header
     parts, pos = [head], len(head)
     for name, spec in signature.items():
@@ -69,12 +73,41 @@ def write_episode(path: Path, fields: dict[str, np.ndarray], signature: Signatur
     parts += [bytes(layout.trailer_offset - pos), EPISODE_TRAILER]
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     try:
-        if os.writev(fd, parts) != layout.size:
-            raise OSError(f"short write of {path}")
+        _write_all(fd, parts, layout.size)
         if fsync:
             os.fdatasync(fd)
+    except OSError:
+        remove_quietly(path)
+        raise
     finally:
         os.close(fd)
+
+
+def _write_all(fd: int, parts: list, size: int) -> None:
+    """writev until every byte is written (a short write is retried, an error raised)."""
+    views = [memoryview(p).cast("B") for p in parts if len(p)]
+    written = 0
+    while views:
+        n = os.writev(fd, views)
+        written += n
+        while views and n >= len(views[0]):
+            n -= len(views[0])
+            views.pop(0)
+        if views:
+            views[0] = views[0][n:]
+    if written != size:
+        raise OSError(errno.EIO, f"wrote {written} of {size} bytes")
+
+
+def remove_quietly(path: Path) -> bool:
+    try:
+        os.unlink(path)
+        return True
+    except FileNotFoundError:
+        return True
+    except OSError as e:
+        log.warning("could not remove %s (%s); it is deleted on the next start", path, e)
+        return False
 
 
 def episode_file_ok(path: Path, layout: EpisodeLayout) -> bool:
@@ -108,24 +141,58 @@ def fsync_dir(path: Path) -> None:
 
 
 def write_json_atomic(path: Path, data: dict) -> None:
+    """Write to a temporary file, sync, rename over `path`, sync the dir; on failure the old
+    file is untouched and the temporary one removed."""
     tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    payload = json.dumps(data).encode()
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            _write_all(fd, [payload], len(payload))
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except OSError:
+        remove_quietly(tmp)
+        raise
     fsync_dir(path.parent)
 
 
+def good_size_path(journal: Path) -> Path:
+    return journal.with_suffix(".good")
+
+
+class JournalBroken(Exception):
+    """A failed append could not be undone: the journal's tail is unknown, stop writing."""
+
+
 class Journal:
-    """Append-only records, each framed by its length and crc32; a torn tail is cut off."""
+    """Append-only records, each framed by its length and crc32; a torn tail is cut off.
+
+    An append either lands whole or, on any error, is truncated away again, so the file
+    never holds a partial record followed by later good ones."""
 
     def __init__(self, path: Path):
+        """Opens for appending after the intact records; a new file's dir entry is synced."""
         self.path = path
+        existed = path.exists()
         records, good_bytes = self.read(path)
         self.num_records = len(records)
-        self._file = open(path, "ab")
-        self._file.truncate(good_bytes)
+        self._fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            os.ftruncate(self._fd, good_bytes)
+            if not existed:
+                fsync_dir(path.parent)
+            if (marker := good_size_path(path)).exists():
+                os.fsync(self._fd)  # the cut is durable before the marker goes
+                os.unlink(marker)
+        except OSError:
+            os.close(self._fd)
+            if not existed:
+                remove_quietly(path)
+            raise
+        self.size = good_bytes
 
     @staticmethod
     def read(path: Path) -> tuple[list[dict], int]:
@@ -133,6 +200,8 @@ class Journal:
         if not path.exists():
             return [], 0
         data = path.read_bytes()
+        if (marker := good_size_path(path)).exists():
+            data = data[:json.loads(marker.read_text())["bytes"]]
         records, pos = [], 0
         while pos + FRAME.size <= len(data):
             length, crc = FRAME.unpack_from(data, pos)
@@ -144,15 +213,39 @@ class Journal:
         return records, pos
 
     def append(self, record: dict, fsync: bool) -> None:
+        """Raises OSError with the file as before, or JournalBroken if it cannot be restored."""
         payload = json.dumps(record).encode()
-        self._file.write(FRAME.pack(len(payload), zlib.crc32(payload)) + payload)
-        self._file.flush()
-        if fsync:
-            os.fdatasync(self._file.fileno())
+        frame = FRAME.pack(len(payload), zlib.crc32(payload)) + payload
+        try:
+            _write_all(self._fd, [frame], len(frame))
+            if fsync:
+                os.fdatasync(self._fd)
+        except OSError as error:
+            try:
+                os.ftruncate(self._fd, self.size)
+                if fsync:
+                    os.fdatasync(self._fd)
+            except OSError as undo:
+                raise JournalBroken(f"journal {self.path.name}: an append failed ({error}) and "
+                                    f"truncating it back failed too ({undo}); "
+                                    + self._mark_good_size()) from error
+            raise
+        self.size += len(frame)
         self.num_records += 1
 
+    def _mark_good_size(self) -> str:
+        """Records, beside the journal, where its good records end, so a restart cuts off the
+        record of the failed append even if it reached the disk."""
+        try:
+            write_json_atomic(good_size_path(self.path), {"bytes": self.size})
+            return "a restart ignores the failed record"
+        except OSError as e:
+            return f"recording its good length failed as well ({e})"
+
     def close(self) -> None:
-        self._file.close()
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
 
 
 class DataDir:
@@ -170,7 +263,7 @@ class DataDir:
         except BlockingIOError:
             raise ValueError(f"data_dir: {self.root} is in use by another replay server") from None
         for stale in self.incoming.iterdir():
-            stale.unlink()
+            remove_quietly(stale)
 
     def episode_path(self, episode_id: int) -> Path:
         return self.episodes / f"{episode_id:012d}.ep"
@@ -194,9 +287,10 @@ class DataDir:
     def drop_unreferenced(self, keep: set[int]) -> None:
         for path in self.episodes.iterdir():
             if not (path.suffix == ".ep" and path.stem.isdigit() and int(path.stem) in keep):
-                path.unlink()
+                remove_quietly(path)
 
     def drop_journals_before(self, seq: int) -> None:
+        """Journals a snapshot covers; one left behind by a failed unlink is never read."""
         for old in self.journal_seqs():
             if old < seq:
-                self.journal_path(old).unlink()
+                remove_quietly(self.journal_path(old))

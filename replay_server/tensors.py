@@ -17,6 +17,11 @@ DTYPES = frozenset({
 })
 # Added to every sampled batch, so no episode may carry a field of this name.
 VALID_FIELD = "valid"
+# Shape bounds: more dimensions than any real field has, or dimensions whose product (zeros
+# aside) no array could have, are refused before they can fix a signature.
+MAX_DIMS = 8
+MAX_DIM = 2**31 - 1
+MAX_ELEMENTS = 2**40
 
 
 @dataclass(frozen=True)
@@ -25,7 +30,7 @@ class FieldSpec:
     shape: tuple[int, ...]  # trailing shape: one step's
 
     def row_bytes(self) -> int:
-        return int(np.prod(self.shape, dtype=np.int64)) * np.dtype(self.dtype).itemsize
+        return math.prod(self.shape) * np.dtype(self.dtype).itemsize
 
 
 Signature = dict[str, FieldSpec]
@@ -46,14 +51,23 @@ def to_array(tensor: replay_pb2.Tensor, where: str) -> np.ndarray:
         raise InvalidArgument(f"{where}.dtype: unknown dtype {tensor.dtype!r}; "
                               f"expected one of {sorted(DTYPES)}")
     shape = tuple(tensor.shape)
-    if any(d < 0 for d in shape):
-        raise InvalidArgument(f"{where}.shape: negative dimension in {list(shape)}")
+    check_shape(shape, f"{where}.shape")
     dtype = wire_dtype(tensor.dtype)
     expected = math.prod(shape) * dtype.itemsize
     if len(tensor.data) != expected:
         raise InvalidArgument(f"{where}.data: {len(tensor.data)} bytes, but shape {list(shape)} "
                               f"of {tensor.dtype} needs {expected}")
     return np.frombuffer(tensor.data, dtype=dtype).reshape(shape)
+
+
+def check_shape(shape: tuple[int, ...], where: str) -> None:
+    if len(shape) > MAX_DIMS:
+        raise InvalidArgument(f"{where}: {len(shape)} dimensions, at most {MAX_DIMS}")
+    if any(d < 0 or d > MAX_DIM for d in shape):
+        raise InvalidArgument(f"{where}: every dimension must be in [0, {MAX_DIM}], got {list(shape)}")
+    if math.prod(d for d in shape if d) > MAX_ELEMENTS:
+        raise InvalidArgument(f"{where}: {list(shape)} has over {MAX_ELEMENTS} elements "
+                              "(zero dimensions aside)")
 
 
 def to_tensor(array: np.ndarray) -> replay_pb2.Tensor:
@@ -80,8 +94,10 @@ def parse_field_spec(text: str) -> tuple[str, FieldSpec]:
         shape = tuple(int(d) for d in dims.split("x")) if dims else ()
     except ValueError:
         raise ValueError(f"field spec {text!r}: shape must be integers joined by 'x'") from None
-    if any(d < 0 for d in shape):
-        raise ValueError(f"field spec {text!r}: negative dimension")
+    try:
+        check_shape((1, *shape), "shape")
+    except InvalidArgument as e:
+        raise ValueError(f"field spec {text!r}: {e}") from None
     return name, FieldSpec(dtype, shape)
 
 
@@ -119,3 +135,15 @@ def check_episode(fields: dict[str, np.ndarray], signature: Signature | None, wh
     if steps == 0:
         raise InvalidArgument(f"{where}.fields: T = 0; an episode needs at least one step")
     return steps
+
+
+def check_metadata(metadata: dict[str, str], where: str, max_keys: int, max_bytes: int) -> int:
+    """Validates one episode's metadata against the limits; returns its size in bytes."""
+    if len(metadata) > max_keys:
+        raise InvalidArgument(f"{where}.metadata: {len(metadata)} keys, at most {max_keys} "
+                              "(--max-metadata-keys)")
+    size = sum(len(k.encode()) + len(v.encode()) for k, v in metadata.items())
+    if size > max_bytes:
+        raise InvalidArgument(f"{where}.metadata: {size} bytes of keys and values, at most "
+                              f"{max_bytes} (--max-metadata-bytes)")
+    return size

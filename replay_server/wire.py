@@ -162,9 +162,15 @@ def _episode(buf: memoryview) -> EpisodeView:
     return episode
 
 
-def decode_insert_request(data: bytes) -> list[EpisodeView]:
-    return [_episode(value) for field, wire_type, value in _fields(memoryview(data))
-            if field == 1 and wire_type == LENGTH]
+def decode_insert_request(data: bytes) -> tuple[list[EpisodeView], str]:
+    """(episodes, insert_id)."""
+    episodes, insert_id = [], ""
+    for field, wire_type, value in _fields(memoryview(data)):
+        if field == 1 and wire_type == LENGTH:
+            episodes.append(_episode(value))
+        elif field == 2 and wire_type == LENGTH:
+            insert_id = _text(value)
+    return episodes, insert_id
 
 
 def decode_sample_response(data: bytes) -> tuple[dict[str, np.ndarray], int, int, bool]:
@@ -216,9 +222,9 @@ def encode_episode(fields: Mapping[str, np.ndarray], metadata: Mapping[str, str]
     return parts
 
 
-def encode_insert_request(episodes: list[list]) -> bytes:
+def encode_insert_request(episodes: list[list], insert_id: str = "") -> bytes:
     """One InsertEpisodesRequest from encode_episode parts: a single copy of the data."""
-    parts = []
+    parts = [_string(2, insert_id)] if insert_id else []
     for episode in episodes:
         parts += [_length_prefixed(1, sum(len(p) for p in episode)), *episode]
     return b"".join(parts)
@@ -239,6 +245,29 @@ def encode_sample_chunk(specs: Mapping[str, tuple[str, tuple[int, ...]]], rows: 
     buffer[total:] = np.frombuffer(trailer, np.uint8)
     fill(views)
     return buffer.tobytes()
+
+
+_MAX_TRAILER = 2 * (1 + 10) + 2  # batch_index and row_start varints, last_chunk
+
+
+def sample_message_bytes(specs: Mapping[str, tuple[str, tuple[int, ...]]], rows: int) -> int:
+    """An upper bound on the size of a SampleSequencesResponse of `rows` rows."""
+    return _chunk_layout(tuple(specs.items()), rows)[1] + _MAX_TRAILER
+
+
+def max_rows_per_message(specs: Mapping[str, tuple[str, tuple[int, ...]]], limit: int) -> int:
+    """The most rows whose message, framing included, fits in `limit` bytes (0: not even one)."""
+    return _max_rows(tuple(specs.items()), limit)
+
+
+@functools.lru_cache(maxsize=256)
+def _max_rows(items: tuple, limit: int) -> int:
+    fixed = _chunk_layout(items, 0)[1] + _MAX_TRAILER
+    row = sum(math.prod(shape) * np.dtype(dtype).itemsize for _, (dtype, shape) in items)
+    rows = (limit - fixed) // row if row else 1 << 31
+    while rows > 0 and _chunk_layout(items, rows)[1] + _MAX_TRAILER > limit:  # longer varints
+        rows -= 1
+    return max(0, rows)
 
 
 @functools.lru_cache(maxsize=256)

@@ -107,7 +107,9 @@ def test_the_first_episode_fixes_the_signature_unless_flags_do(start_server):
     ({"batch_size": 2, "sequence_length": 5, "num_batches": -1}, "INVALID_ARGUMENT", "num_batches"),
     ({"batch_size": 2, "sequence_length": 5, "timeout_seconds": -1}, "INVALID_ARGUMENT",
      "timeout_seconds"),
-    ({"batch_size": 1, "sequence_length": 100_000}, "RESOURCE_EXHAUSTED", "sequence_length"),
+    ({"batch_size": 1, "sequence_length": 100_000}, "INVALID_ARGUMENT", "sequence_length"),
+    ({"batch_size": 1, "sequence_length": 100, "max_message_bytes": 10_000}, "RESOURCE_EXHAUSTED",
+     "sequence_length"),
 ])
 def test_bad_sample_requests(seeded_server, request_fields, code, names):
     _, client, stub = seeded_server
@@ -149,8 +151,9 @@ def test_an_episode_without_the_field_a_rule_reads_is_refused(start_server, flag
 def test_a_sequence_over_the_limit_is_refused_after_waiting_for_the_first_episode(start_server):
     server = start_server("--min-steps", "10", capacity=1000)
     stub = replay_pb2_grpc.ReplayServiceStub(grpc.insecure_channel(server.address))
-    request = replay_pb2.SampleSequencesRequest(batch_size=1, sequence_length=100_000,
-                                                num_batches=1, timeout_seconds=20)
+    request = replay_pb2.SampleSequencesRequest(batch_size=1, sequence_length=100,
+                                                num_batches=1, timeout_seconds=20,
+                                                max_message_bytes=10_000)
     errors = []
 
     def sample():

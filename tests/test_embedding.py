@@ -1,5 +1,6 @@
 import subprocess
 import sys
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -19,6 +20,11 @@ def image_episode(rng: np.random.Generator, steps: int = 12) -> np.ndarray:
 def symbolic_episode(rng: np.random.Generator, steps: int = 50) -> np.ndarray:
     """MiniGrid-like grids: small integer codes per cell."""
     return rng.integers(0, 11, (steps, *SYMBOLIC), dtype=np.uint8)
+
+
+def wide_episode(rng: np.random.Generator, steps: int = 20) -> np.ndarray:
+    """Steps of 20000 numbers, which the MLP sees averaged in blocks of 5."""
+    return rng.integers(0, 256, (steps, 20_000), dtype=np.uint8)
 
 
 def near_duplicate(rng: np.random.Generator, episode: np.ndarray, kind: str) -> np.ndarray:
@@ -103,7 +109,8 @@ def test_rejects_wrong_shapes(field_shape, bad_shape, expected):
 
 @pytest.mark.parametrize(
     ("field_shape", "make_episode", "kind"),
-    [(IMAGE, image_episode, "image"), (SYMBOLIC, symbolic_episode, "symbolic")],
+    [(IMAGE, image_episode, "image"), (SYMBOLIC, symbolic_episode, "symbolic"),
+     ((20_000,), wide_episode, "symbolic")],
 )
 def test_near_duplicates_are_closer_than_distinct_episodes(field_shape, make_episode, kind):
     rng = np.random.default_rng(2)
@@ -134,3 +141,22 @@ def test_median_distance():
     assert median_distance(np.zeros(2), others) == pytest.approx(3.0)  # median of 0, 1, 5, 10
     assert median_distance(np.zeros(2), others[:3]) == pytest.approx(5.0)
     assert median_distance(np.zeros(2), np.zeros((0, 2))) == 0.0
+
+
+@pytest.mark.parametrize("field_shape", [(1_500_000,), (1000, 1000, 2), (1000, 1000, 3)])
+def test_huge_fields_embed_in_bounded_memory(field_shape):
+    episode = np.random.default_rng(4).integers(0, 256, (16, *field_shape), dtype=np.uint8)
+    tracemalloc.start()
+    try:
+        embedder = EpisodeEmbedder(field_shape, seed=0)
+        first = embedder(episode)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    # Unbounded, the MLP's first layer alone was 1.5-2 M x 256 floats and the ConvLSTM held the
+    # whole episode as float32 (192 MB); the float32 working memory is now ~16 MB per chunk.
+    assert peak < 64 << 20, peak
+    if not embedder.is_image:
+        assert sum(w.nbytes for w in embedder._mlp) < 5 << 20
+    assert np.linalg.norm(first) == pytest.approx(1.0, abs=1e-5)
+    assert first.tobytes() == EpisodeEmbedder(field_shape, seed=0)(episode).tobytes()

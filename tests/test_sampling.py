@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from replay_server.sampling import Catalog, Recent, Reward, Uncertainty, Uniform, start_positions
+from replay_server.sampling import (Catalog, Recent, Reward, Uncertainty, Uniform, draw_weighted,
+                                     start_positions)
 
 DRAWS = 40_000
 
@@ -78,3 +79,24 @@ def test_an_episodes_last_step_is_in_a_sequence_as_often_as_a_middle_one(steps, 
     assert abs(covered[-1] - base) <= tolerance and abs(covered[0] - base) <= tolerance
     assert covered.min() >= base - tolerance
     assert covered.max() <= (2 * length - 1) / (steps + length - 1) + tolerance
+
+
+def test_huge_scores_are_drawn_in_proportion():
+    # The cumulative sum of [1e308, 1e308, 1] overflowed to inf, sending every draw to the last.
+    freq = frequencies(Uncertainty(), catalog([20] * 3, score=[1e308, 1e308, 1.0]))
+    assert_matches(freq, [1, 1, 0])
+
+
+@pytest.mark.parametrize(("ret", "temperature", "expected"), [
+    ([1e308, -1e308, 1e308], 1e-300, [1, 0, 1]),  # ret / temperature overflowed to inf - inf
+    ([1e308, -1e308], 1e308, np.exp([1.0, -1.0])),  # their difference overflows, halves do not
+])
+def test_reward_weights_stay_finite_for_extreme_returns_and_temperatures(ret, temperature,
+                                                                        expected):
+    cat = catalog([20] * len(ret), ret=ret)
+    assert_matches(frequencies(Reward(temperature), cat), expected)
+
+
+def test_all_zero_weights_draw_uniformly():
+    positions = draw_weighted(np.zeros(4))(np.random.default_rng(1), DRAWS)
+    assert_matches(np.bincount(positions, minlength=4) / DRAWS, [1, 1, 1, 1])

@@ -1,6 +1,8 @@
 """Bearer-token auth and TLS."""
 
+import os
 import subprocess
+import sys
 
 import grpc
 import numpy as np
@@ -47,6 +49,34 @@ def test_the_token_can_come_from_the_environment(start_server):
         bad.info()
     assert error.value.code() == grpc.StatusCode.UNAUTHENTICATED
     with server.client(token="from-env") as good:
+        assert good.info()["num_episodes"] == 0
+
+
+@pytest.mark.parametrize("how", ["env", "flag", "file"])
+def test_an_empty_token_is_refused_instead_of_turning_auth_off(tmp_path, how):
+    """REPLAY_AUTH_TOKEN="" used to start a server with no authentication at all."""
+    empty = tmp_path / "token"
+    empty.write_text("  \n")
+    flags = {"env": [], "flag": ["--auth-token", ""], "file": ["--auth-token-file", str(empty)]}
+    env = {k: v for k, v in os.environ.items() if k != "REPLAY_AUTH_TOKEN"}
+    result = subprocess.run(
+        [sys.executable, "-m", "replay_server", "--port", "0", "--data-dir", str(tmp_path / "d"),
+         "--capacity-steps", "10", *flags[how]], capture_output=True, text=True, timeout=60,
+        env={**env, **({"REPLAY_AUTH_TOKEN": ""} if how == "env" else {})})
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert "token is empty" in lines[-1] and "Traceback" not in result.stderr
+
+
+def test_the_token_can_come_from_a_file(start_server, tmp_path):
+    token = tmp_path / "token"
+    token.write_text("from-file\n")
+    server = start_server("--auth-token-file", str(token), capacity=500)
+    assert "from-file" not in " ".join(server.proc.args)
+    with server.client(retries=0) as bad, pytest.raises(grpc.RpcError) as error:
+        bad.info()
+    assert error.value.code() == grpc.StatusCode.UNAUTHENTICATED
+    with server.client(token="from-file") as good:
         assert good.info()["num_episodes"] == 0
 
 

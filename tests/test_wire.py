@@ -37,7 +37,7 @@ def test_library_encoded_inserts_decode_to_the_same_episodes():
     episodes = [(sample_fields(rng), {"task": "a", "x": ""}, 0.25), (sample_fields(rng), {}, 0.0)]
     data = replay_pb2.InsertEpisodesRequest(
         episodes=[library_episode(*e) for e in episodes]).SerializeToString()
-    decoded = wire.decode_insert_request(data)
+    decoded = wire.decode_insert_request(data)[0]
     assert len(decoded) == 2
     for view, (fields, metadata, score) in zip(decoded, episodes):
         arrays = {k: to_array(t, k) for k, t in view.fields.items()}
@@ -64,7 +64,7 @@ def test_unknown_fields_unpacked_shapes_and_negative_dims_decode_like_the_librar
     episode = (wire._length_prefixed(1, len(entry)) + entry
                + wire._key(12, wire.FIXED32) + b"\0\0\0\0")  # unknown fixed32
     data = wire._length_prefixed(1, len(episode)) + episode
-    ours = wire.decode_insert_request(data)[0].fields["f"]
+    ours = wire.decode_insert_request(data)[0][0].fields["f"]
     library = replay_pb2.InsertEpisodesRequest.FromString(data).episodes[0].fields["f"]
     assert ours.shape == tuple(library.shape) == (2, -1) and ours.dtype == library.dtype
 

@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16replay/v1/replay.proto\x12\treplay.v1\"4\n\x06Tensor\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"\xef\x01\n\x07\x45pisode\x12.\n\x06\x66ields\x18\x01 \x03(\x0b\x32\x1e.replay.v1.Episode.FieldsEntry\x12\x32\n\x08metadata\x18\x02 \x03(\x0b\x32 .replay.v1.Episode.MetadataEntry\x12\r\n\x05score\x18\x03 \x01(\x01\x1a@\n\x0b\x46ieldsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12 \n\x05value\x18\x02 \x01(\x0b\x32\x11.replay.v1.Tensor:\x02\x38\x01\x1a/\n\rMetadataEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"=\n\x15InsertEpisodesRequest\x12$\n\x08\x65pisodes\x18\x01 \x03(\x0b\x32\x12.replay.v1.Episode\"N\n\x16InsertEpisodesResponse\x12\x19\n\x11\x65pisodes_received\x18\x01 \x01(\x03\x12\x19\n\x11\x65pisodes_admitted\x18\x02 \x01(\x03\"\x8e\x01\n\x16SampleSequencesRequest\x12\x12\n\nbatch_size\x18\x01 \x01(\x05\x12\x17\n\x0fsequence_length\x18\x02 \x01(\x05\x12\x13\n\x0bnum_batches\x18\x03 \x01(\x05\x12\x19\n\x11max_message_bytes\x18\x04 \x01(\x03\x12\x17\n\x0ftimeout_seconds\x18\x05 \x01(\x01\"\xd7\x01\n\x17SampleSequencesResponse\x12>\n\x06\x66ields\x18\x01 \x03(\x0b\x32..replay.v1.SampleSequencesResponse.FieldsEntry\x12\x13\n\x0b\x62\x61tch_index\x18\x02 \x01(\x03\x12\x11\n\trow_start\x18\x03 \x01(\x05\x12\x12\n\nlast_chunk\x18\x04 \x01(\x08\x1a@\n\x0b\x46ieldsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12 \n\x05value\x18\x02 \x01(\x0b\x32\x11.replay.v1.Tensor:\x02\x38\x01\"\"\n\x0eGetInfoRequest\x12\x10\n\x08group_by\x18\x01 \x01(\t\"7\n\tFieldSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05\x64type\x18\x02 \x01(\t\x12\r\n\x05shape\x18\x03 \x03(\x03\"\x9e\x04\n\x0fGetInfoResponse\x12\x14\n\x0cnum_episodes\x18\x01 \x01(\x03\x12\x11\n\tnum_steps\x18\x02 \x01(\x03\x12\x16\n\x0e\x63\x61pacity_steps\x18\x03 \x01(\x03\x12\x11\n\tadmission\x18\x04 \x01(\t\x12\x10\n\x08sampling\x18\x05 \x01(\t\x12\x19\n\x11\x65pisodes_received\x18\x06 \x01(\x03\x12\x16\n\x0esteps_received\x18\x07 \x01(\x03\x12\'\n\tsignature\x18\x08 \x03(\x0b\x32\x14.replay.v1.FieldSpec\x12\x15\n\rsteps_sampled\x18\t \x01(\x03\x12\x17\n\x0f\x62\x61tches_sampled\x18\n \x01(\x03\x12\x1a\n\x12samples_per_insert\x18\x0b \x01(\x01\x12J\n\x11\x65pisodes_by_group\x18\x0c \x03(\x0b\x32/.replay.v1.GetInfoResponse.EpisodesByGroupEntry\x12\x44\n\x0esteps_by_group\x18\r \x03(\x0b\x32,.replay.v1.GetInfoResponse.StepsByGroupEntry\x1a\x36\n\x14\x45pisodesByGroupEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x03:\x02\x38\x01\x1a\x33\n\x11StepsByGroupEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x03:\x02\x38\x01\"\x13\n\x11\x43heckpointRequest\"\"\n\x12\x43heckpointResponse\x12\x0c\n\x04path\x18\x01 \x01(\t2\xd1\x02\n\rReplayService\x12W\n\x0eInsertEpisodes\x12 .replay.v1.InsertEpisodesRequest\x1a!.replay.v1.InsertEpisodesResponse(\x01\x12Z\n\x0fSampleSequences\x12!.replay.v1.SampleSequencesRequest\x1a\".replay.v1.SampleSequencesResponse0\x01\x12@\n\x07GetInfo\x12\x19.replay.v1.GetInfoRequest\x1a\x1a.replay.v1.GetInfoResponse\x12I\n\nCheckpoint\x12\x1c.replay.v1.CheckpointRequest\x1a\x1d.replay.v1.CheckpointResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16replay/v1/replay.proto\x12\treplay.v1\"4\n\x06Tensor\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"\xef\x01\n\x07\x45pisode\x12.\n\x06\x66ields\x18\x01 \x03(\x0b\x32\x1e.replay.v1.Episode.FieldsEntry\x12\x32\n\x08metadata\x18\x02 \x03(\x0b\x32 .replay.v1.Episode.MetadataEntry\x12\r\n\x05score\x18\x03 \x01(\x01\x1a@\n\x0b\x46ieldsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12 \n\x05value\x18\x02 \x01(\x0b\x32\x11.replay.v1.Tensor:\x02\x38\x01\x1a/\n\rMetadataEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"P\n\x15InsertEpisodesRequest\x12$\n\x08\x65pisodes\x18\x01 \x03(\x0b\x32\x12.replay.v1.Episode\x12\x11\n\tinsert_id\x18\x02 \x01(\t\"a\n\x16InsertEpisodesResponse\x12\x19\n\x11\x65pisodes_received\x18\x01 \x01(\x03\x12\x19\n\x11\x65pisodes_admitted\x18\x02 \x01(\x03\x12\x11\n\tduplicate\x18\x03 \x01(\x08\"\x8e\x01\n\x16SampleSequencesRequest\x12\x12\n\nbatch_size\x18\x01 \x01(\x05\x12\x17\n\x0fsequence_length\x18\x02 \x01(\x05\x12\x13\n\x0bnum_batches\x18\x03 \x01(\x05\x12\x19\n\x11max_message_bytes\x18\x04 \x01(\x03\x12\x17\n\x0ftimeout_seconds\x18\x05 \x01(\x01\"\xd7\x01\n\x17SampleSequencesResponse\x12>\n\x06\x66ields\x18\x01 \x03(\x0b\x32..replay.v1.SampleSequencesResponse.FieldsEntry\x12\x13\n\x0b\x62\x61tch_index\x18\x02 \x01(\x03\x12\x11\n\trow_start\x18\x03 \x01(\x05\x12\x12\n\nlast_chunk\x18\x04 \x01(\x08\x1a@\n\x0b\x46ieldsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12 \n\x05value\x18\x02 \x01(\x0b\x32\x11.replay.v1.Tensor:\x02\x38\x01\"\"\n\x0eGetInfoRequest\x12\x10\n\x08group_by\x18\x01 \x01(\t\"7\n\tFieldSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05\x64type\x18\x02 \x01(\t\x12\r\n\x05shape\x18\x03 \x03(\x03\"\xf7\x04\n\x0fGetInfoResponse\x12\x14\n\x0cnum_episodes\x18\x01 \x01(\x03\x12\x11\n\tnum_steps\x18\x02 \x01(\x03\x12\x16\n\x0e\x63\x61pacity_steps\x18\x03 \x01(\x03\x12\x11\n\tadmission\x18\x04 \x01(\t\x12\x10\n\x08sampling\x18\x05 \x01(\t\x12\x19\n\x11\x65pisodes_received\x18\x06 \x01(\x03\x12\x16\n\x0esteps_received\x18\x07 \x01(\x03\x12\'\n\tsignature\x18\x08 \x03(\x0b\x32\x14.replay.v1.FieldSpec\x12\x15\n\rsteps_sampled\x18\t \x01(\x03\x12\x17\n\x0f\x62\x61tches_sampled\x18\n \x01(\x03\x12\x1a\n\x12samples_per_insert\x18\x0b \x01(\x01\x12J\n\x11\x65pisodes_by_group\x18\x0c \x03(\x0b\x32/.replay.v1.GetInfoResponse.EpisodesByGroupEntry\x12\x44\n\x0esteps_by_group\x18\r \x03(\x0b\x32,.replay.v1.GetInfoResponse.StepsByGroupEntry\x12\x16\n\x0egroups_omitted\x18\x0e \x01(\x03\x12\x16\n\x0emetadata_bytes\x18\x0f \x01(\x03\x12\'\n\x06limits\x18\x10 \x01(\x0b\x32\x17.replay.v1.ServerLimits\x1a\x36\n\x14\x45pisodesByGroupEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x03:\x02\x38\x01\x1a\x33\n\x11StepsByGroupEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x03:\x02\x38\x01\"\xdc\x01\n\x0cServerLimits\x12\x19\n\x11max_message_bytes\x18\x01 \x01(\x03\x12\x17\n\x0fmax_sample_rows\x18\x02 \x01(\x03\x12\x17\n\x0fmax_batch_bytes\x18\x03 \x01(\x03\x12\x19\n\x11max_metadata_keys\x18\x04 \x01(\x03\x12\x1a\n\x12max_metadata_bytes\x18\x05 \x01(\x03\x12\x18\n\x10max_stream_bytes\x18\x06 \x01(\x03\x12\x18\n\x10max_staged_bytes\x18\x07 \x01(\x03\x12\x14\n\x0c\x64\x65\x64up_window\x18\x08 \x01(\x03\"\x13\n\x11\x43heckpointRequest\"\"\n\x12\x43heckpointResponse\x12\x0c\n\x04path\x18\x01 \x01(\t2\xd1\x02\n\rReplayService\x12W\n\x0eInsertEpisodes\x12 .replay.v1.InsertEpisodesRequest\x1a!.replay.v1.InsertEpisodesResponse(\x01\x12Z\n\x0fSampleSequences\x12!.replay.v1.SampleSequencesRequest\x1a\".replay.v1.SampleSequencesResponse0\x01\x12@\n\x07GetInfo\x12\x19.replay.v1.GetInfoRequest\x1a\x1a.replay.v1.GetInfoResponse\x12I\n\nCheckpoint\x12\x1c.replay.v1.CheckpointRequest\x1a\x1d.replay.v1.CheckpointResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -50,29 +50,31 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_EPISODE_METADATAENTRY']._serialized_start=284
   _globals['_EPISODE_METADATAENTRY']._serialized_end=331
   _globals['_INSERTEPISODESREQUEST']._serialized_start=333
-  _globals['_INSERTEPISODESREQUEST']._serialized_end=394
-  _globals['_INSERTEPISODESRESPONSE']._serialized_start=396
-  _globals['_INSERTEPISODESRESPONSE']._serialized_end=474
-  _globals['_SAMPLESEQUENCESREQUEST']._serialized_start=477
-  _globals['_SAMPLESEQUENCESREQUEST']._serialized_end=619
-  _globals['_SAMPLESEQUENCESRESPONSE']._serialized_start=622
-  _globals['_SAMPLESEQUENCESRESPONSE']._serialized_end=837
+  _globals['_INSERTEPISODESREQUEST']._serialized_end=413
+  _globals['_INSERTEPISODESRESPONSE']._serialized_start=415
+  _globals['_INSERTEPISODESRESPONSE']._serialized_end=512
+  _globals['_SAMPLESEQUENCESREQUEST']._serialized_start=515
+  _globals['_SAMPLESEQUENCESREQUEST']._serialized_end=657
+  _globals['_SAMPLESEQUENCESRESPONSE']._serialized_start=660
+  _globals['_SAMPLESEQUENCESRESPONSE']._serialized_end=875
   _globals['_SAMPLESEQUENCESRESPONSE_FIELDSENTRY']._serialized_start=218
   _globals['_SAMPLESEQUENCESRESPONSE_FIELDSENTRY']._serialized_end=282
-  _globals['_GETINFOREQUEST']._serialized_start=839
-  _globals['_GETINFOREQUEST']._serialized_end=873
-  _globals['_FIELDSPEC']._serialized_start=875
-  _globals['_FIELDSPEC']._serialized_end=930
-  _globals['_GETINFORESPONSE']._serialized_start=933
-  _globals['_GETINFORESPONSE']._serialized_end=1475
-  _globals['_GETINFORESPONSE_EPISODESBYGROUPENTRY']._serialized_start=1368
-  _globals['_GETINFORESPONSE_EPISODESBYGROUPENTRY']._serialized_end=1422
-  _globals['_GETINFORESPONSE_STEPSBYGROUPENTRY']._serialized_start=1424
-  _globals['_GETINFORESPONSE_STEPSBYGROUPENTRY']._serialized_end=1475
-  _globals['_CHECKPOINTREQUEST']._serialized_start=1477
-  _globals['_CHECKPOINTREQUEST']._serialized_end=1496
-  _globals['_CHECKPOINTRESPONSE']._serialized_start=1498
-  _globals['_CHECKPOINTRESPONSE']._serialized_end=1532
-  _globals['_REPLAYSERVICE']._serialized_start=1535
-  _globals['_REPLAYSERVICE']._serialized_end=1872
+  _globals['_GETINFOREQUEST']._serialized_start=877
+  _globals['_GETINFOREQUEST']._serialized_end=911
+  _globals['_FIELDSPEC']._serialized_start=913
+  _globals['_FIELDSPEC']._serialized_end=968
+  _globals['_GETINFORESPONSE']._serialized_start=971
+  _globals['_GETINFORESPONSE']._serialized_end=1602
+  _globals['_GETINFORESPONSE_EPISODESBYGROUPENTRY']._serialized_start=1495
+  _globals['_GETINFORESPONSE_EPISODESBYGROUPENTRY']._serialized_end=1549
+  _globals['_GETINFORESPONSE_STEPSBYGROUPENTRY']._serialized_start=1551
+  _globals['_GETINFORESPONSE_STEPSBYGROUPENTRY']._serialized_end=1602
+  _globals['_SERVERLIMITS']._serialized_start=1605
+  _globals['_SERVERLIMITS']._serialized_end=1825
+  _globals['_CHECKPOINTREQUEST']._serialized_start=1827
+  _globals['_CHECKPOINTREQUEST']._serialized_end=1846
+  _globals['_CHECKPOINTRESPONSE']._serialized_start=1848
+  _globals['_CHECKPOINTRESPONSE']._serialized_end=1882
+  _globals['_REPLAYSERVICE']._serialized_start=1885
+  _globals['_REPLAYSERVICE']._serialized_end=2222
 # @@protoc_insertion_point(module_scope)

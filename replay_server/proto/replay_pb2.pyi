@@ -41,18 +41,22 @@ class Episode(_message.Message):
     def __init__(self, fields: _Optional[_Mapping[str, Tensor]] = ..., metadata: _Optional[_Mapping[str, str]] = ..., score: _Optional[float] = ...) -> None: ...
 
 class InsertEpisodesRequest(_message.Message):
-    __slots__ = ("episodes",)
+    __slots__ = ("episodes", "insert_id")
     EPISODES_FIELD_NUMBER: _ClassVar[int]
+    INSERT_ID_FIELD_NUMBER: _ClassVar[int]
     episodes: _containers.RepeatedCompositeFieldContainer[Episode]
-    def __init__(self, episodes: _Optional[_Iterable[_Union[Episode, _Mapping]]] = ...) -> None: ...
+    insert_id: str
+    def __init__(self, episodes: _Optional[_Iterable[_Union[Episode, _Mapping]]] = ..., insert_id: _Optional[str] = ...) -> None: ...
 
 class InsertEpisodesResponse(_message.Message):
-    __slots__ = ("episodes_received", "episodes_admitted")
+    __slots__ = ("episodes_received", "episodes_admitted", "duplicate")
     EPISODES_RECEIVED_FIELD_NUMBER: _ClassVar[int]
     EPISODES_ADMITTED_FIELD_NUMBER: _ClassVar[int]
+    DUPLICATE_FIELD_NUMBER: _ClassVar[int]
     episodes_received: int
     episodes_admitted: int
-    def __init__(self, episodes_received: _Optional[int] = ..., episodes_admitted: _Optional[int] = ...) -> None: ...
+    duplicate: bool
+    def __init__(self, episodes_received: _Optional[int] = ..., episodes_admitted: _Optional[int] = ..., duplicate: _Optional[bool] = ...) -> None: ...
 
 class SampleSequencesRequest(_message.Message):
     __slots__ = ("batch_size", "sequence_length", "num_batches", "max_message_bytes", "timeout_seconds")
@@ -104,7 +108,7 @@ class FieldSpec(_message.Message):
     def __init__(self, name: _Optional[str] = ..., dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class GetInfoResponse(_message.Message):
-    __slots__ = ("num_episodes", "num_steps", "capacity_steps", "admission", "sampling", "episodes_received", "steps_received", "signature", "steps_sampled", "batches_sampled", "samples_per_insert", "episodes_by_group", "steps_by_group")
+    __slots__ = ("num_episodes", "num_steps", "capacity_steps", "admission", "sampling", "episodes_received", "steps_received", "signature", "steps_sampled", "batches_sampled", "samples_per_insert", "episodes_by_group", "steps_by_group", "groups_omitted", "metadata_bytes", "limits")
     class EpisodesByGroupEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -132,6 +136,9 @@ class GetInfoResponse(_message.Message):
     SAMPLES_PER_INSERT_FIELD_NUMBER: _ClassVar[int]
     EPISODES_BY_GROUP_FIELD_NUMBER: _ClassVar[int]
     STEPS_BY_GROUP_FIELD_NUMBER: _ClassVar[int]
+    GROUPS_OMITTED_FIELD_NUMBER: _ClassVar[int]
+    METADATA_BYTES_FIELD_NUMBER: _ClassVar[int]
+    LIMITS_FIELD_NUMBER: _ClassVar[int]
     num_episodes: int
     num_steps: int
     capacity_steps: int
@@ -145,7 +152,30 @@ class GetInfoResponse(_message.Message):
     samples_per_insert: float
     episodes_by_group: _containers.ScalarMap[str, int]
     steps_by_group: _containers.ScalarMap[str, int]
-    def __init__(self, num_episodes: _Optional[int] = ..., num_steps: _Optional[int] = ..., capacity_steps: _Optional[int] = ..., admission: _Optional[str] = ..., sampling: _Optional[str] = ..., episodes_received: _Optional[int] = ..., steps_received: _Optional[int] = ..., signature: _Optional[_Iterable[_Union[FieldSpec, _Mapping]]] = ..., steps_sampled: _Optional[int] = ..., batches_sampled: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., episodes_by_group: _Optional[_Mapping[str, int]] = ..., steps_by_group: _Optional[_Mapping[str, int]] = ...) -> None: ...
+    groups_omitted: int
+    metadata_bytes: int
+    limits: ServerLimits
+    def __init__(self, num_episodes: _Optional[int] = ..., num_steps: _Optional[int] = ..., capacity_steps: _Optional[int] = ..., admission: _Optional[str] = ..., sampling: _Optional[str] = ..., episodes_received: _Optional[int] = ..., steps_received: _Optional[int] = ..., signature: _Optional[_Iterable[_Union[FieldSpec, _Mapping]]] = ..., steps_sampled: _Optional[int] = ..., batches_sampled: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., episodes_by_group: _Optional[_Mapping[str, int]] = ..., steps_by_group: _Optional[_Mapping[str, int]] = ..., groups_omitted: _Optional[int] = ..., metadata_bytes: _Optional[int] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ...) -> None: ...
+
+class ServerLimits(_message.Message):
+    __slots__ = ("max_message_bytes", "max_sample_rows", "max_batch_bytes", "max_metadata_keys", "max_metadata_bytes", "max_stream_bytes", "max_staged_bytes", "dedup_window")
+    MAX_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
+    MAX_SAMPLE_ROWS_FIELD_NUMBER: _ClassVar[int]
+    MAX_BATCH_BYTES_FIELD_NUMBER: _ClassVar[int]
+    MAX_METADATA_KEYS_FIELD_NUMBER: _ClassVar[int]
+    MAX_METADATA_BYTES_FIELD_NUMBER: _ClassVar[int]
+    MAX_STREAM_BYTES_FIELD_NUMBER: _ClassVar[int]
+    MAX_STAGED_BYTES_FIELD_NUMBER: _ClassVar[int]
+    DEDUP_WINDOW_FIELD_NUMBER: _ClassVar[int]
+    max_message_bytes: int
+    max_sample_rows: int
+    max_batch_bytes: int
+    max_metadata_keys: int
+    max_metadata_bytes: int
+    max_stream_bytes: int
+    max_staged_bytes: int
+    dedup_window: int
+    def __init__(self, max_message_bytes: _Optional[int] = ..., max_sample_rows: _Optional[int] = ..., max_batch_bytes: _Optional[int] = ..., max_metadata_keys: _Optional[int] = ..., max_metadata_bytes: _Optional[int] = ..., max_stream_bytes: _Optional[int] = ..., max_staged_bytes: _Optional[int] = ..., dedup_window: _Optional[int] = ...) -> None: ...
 
 class CheckpointRequest(_message.Message):
     __slots__ = ()

@@ -1,0 +1,149 @@
+"""One InsertEpisodes call: its episodes validated and written to incoming/ until commit.
+
+What a stream may stage is bounded, so a client cannot fill the disk before
+admission: `stage_factor` x the buffer's capacity in bytes plus one episode per
+stream, twice that over all open streams (ReplayBuffer.reserve_staging).
+"""
+
+import functools
+import threading
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from replay_server.embedding import EpisodeEmbedder
+from replay_server.errors import InvalidArgument, ResourceExhausted, disk_error
+from replay_server.index import Entry
+from replay_server.storage import EpisodeLayout, remove_quietly, write_episode
+from replay_server.tensors import Signature, check_episode, check_metadata, signature_of
+
+if TYPE_CHECKING:
+    from replay_server.buffer import ReplayBuffer
+
+MAX_INSERT_ID_BYTES = 128
+_READERS = {"coverage_field": "coverage admission embeds", "reward_field": "reward sampling sums"}
+
+
+@dataclass(eq=False)
+class StagedEpisode:
+    path: Path
+    entry: Entry  # id assigned at commit
+    nbytes: int
+
+
+class InsertStream:
+    """Use from one request at a time; `discard` may come from another thread and waits for a
+    commit in progress (after a successful commit there is nothing left to discard)."""
+
+    def __init__(self, buffer: "ReplayBuffer"):
+        self.buffer = buffer
+        self.signature = buffer.signature
+        self.staged: list[StagedEpisode] = []
+        self.insert_id = ""
+        self.staged_bytes = 0
+        self._lock = threading.Lock()
+
+    def set_insert_id(self, insert_id: str) -> None:
+        if len(insert_id.encode()) > MAX_INSERT_ID_BYTES:
+            raise InvalidArgument(f"insert_id: {len(insert_id.encode())} bytes, at most "
+                                  f"{MAX_INSERT_ID_BYTES}")
+        if self.insert_id and insert_id != self.insert_id:
+            raise InvalidArgument(f"insert_id: {insert_id!r} differs from the stream's first "
+                                  f"{self.insert_id!r}")
+        self.insert_id = insert_id
+
+    def add(self, fields: dict[str, np.ndarray], metadata: dict[str, str], score: float,
+            where: str) -> None:
+        config = self.buffer.config
+        check_metadata(metadata, where, config.max_metadata_keys, config.max_metadata_bytes)
+        steps = check_episode(fields, self.signature, where, config.allow_nonfinite)
+        if steps > config.capacity_steps:
+            raise InvalidArgument(f"{where}: T = {steps} exceeds capacity_steps "
+                                  f"{config.capacity_steps}, so it could never be stored")
+        if not np.isfinite(score) or (config.sampling == "uncertainty" and score < 0):
+            raise InvalidArgument(f"{where}.score: must be finite"
+                                  + (" and >= 0 for uncertainty sampling"
+                                     if config.sampling == "uncertainty" else "")
+                                  + f", got {score}")
+        signature = self.signature or signature_of(fields)
+        self._check_fields_read(signature)
+        ret = _episode_return(fields[config.reward_field], config.reward_field, where) \
+            if config.sampling == "reward" else 0.0
+        layout = episode_layout(signature, steps)
+        self._check_stream_bytes(signature, layout.size, where)
+        embedder = _embedder(signature[config.coverage_field].shape, config.seed) \
+            if config.admission == "coverage" else None
+        entry = Entry(id=-1, steps=steps, metadata=dict(metadata), score=float(score), ret=ret,
+                      embedding=embedder(fields[config.coverage_field]) if embedder else None)
+        path = self.buffer.dir.incoming / f"{uuid.uuid4().hex}.tmp"
+        with self._lock:
+            self.buffer.reserve_staging(layout.size, signature, where)
+            try:
+                write_episode(path, fields, signature, layout, fsync=config.fsync)
+            except OSError as e:
+                self.buffer.release_staging(layout.size)
+                raise disk_error(f"{where}: staging", e) from e
+            self.signature = signature
+            self.staged.append(StagedEpisode(path, entry, layout.size))
+            self.staged_bytes += layout.size
+
+    def _check_fields_read(self, signature: Signature) -> None:
+        for name, option in self.buffer.config.fields_read().items():
+            if name not in signature:
+                raise InvalidArgument(f"fields: {_READERS[option]} field {name!r} "
+                                      f"(--{option.replace('_', '-')}), which the episodes lack")
+
+    def _check_stream_bytes(self, signature: Signature, nbytes: int, where: str) -> None:
+        limit = self.buffer.config.stage_factor * self.buffer.capacity_bytes(signature)
+        if self.staged_bytes > limit:
+            raise ResourceExhausted(
+                f"{where}: the stream has staged {self.staged_bytes} bytes, over {limit:.0f} "
+                "(--stage-factor x the buffer's capacity in bytes); send fewer episodes per call")
+
+    def commit(self) -> tuple[int, int, bool]:
+        """See ReplayBuffer.commit; the staged files are moved in or removed either way."""
+        with self._lock:
+            if not self.staged:  # nothing sent, or a committed stream's retry (not staged)
+                counts = self.insert_id and self.buffer.duplicate_of(self.insert_id)
+                return (*counts, True) if counts else (0, 0, False)
+            try:
+                return self.buffer.commit(self)
+            finally:
+                self._discard_locked()
+
+    def discard(self) -> None:
+        with self._lock:
+            self._discard_locked()
+
+    def _discard_locked(self) -> None:
+        for item in self.staged:
+            remove_quietly(item.path)  # after a commit: already moved, nothing to remove
+        self.buffer.release_staging(self.staged_bytes)
+        self.staged.clear()
+        self.staged_bytes = 0
+
+
+def _episode_return(reward: np.ndarray, reward_field: str, where: str) -> float:
+    with np.errstate(over="ignore", invalid="ignore"):
+        ret = float(np.sum(reward, dtype=np.float64))
+    if not np.isfinite(ret):
+        raise InvalidArgument(f"{where}.fields['{reward_field}']: the episode's return "
+                              f"is {ret} (a sum beyond float64)")
+    return ret
+
+
+@functools.lru_cache(maxsize=4096)
+def _layout(signature_items: tuple, steps: int) -> EpisodeLayout:
+    return EpisodeLayout(dict(signature_items), steps)
+
+
+def episode_layout(signature: Signature, steps: int) -> EpisodeLayout:
+    return _layout(tuple(signature.items()), steps)
+
+
+@functools.lru_cache(maxsize=8)
+def _embedder(shape: tuple[int, ...], seed: int) -> EpisodeEmbedder:
+    return EpisodeEmbedder(shape, seed)
