@@ -9,6 +9,9 @@ one journal record before it returns. Two locks:
     lock         guards the in-memory state that sampling reads; never held
                  across disk I/O, so a slow fsync does not stall samplers
 
+Sampling draws only from journaled episodes: a commit's own become visible once
+its record is synced (the episodes it evicts vanish at once).
+
 All-or-nothing: a commit's disk steps either happen before memory changes
 (renames: undone by deleting the files) or are undone after (a failed journal
 append truncates the journal and rolls memory back to an undo point). When an
@@ -17,6 +20,7 @@ still agree up to the last good commit, and a restart continues from there.
 """
 
 import functools
+import itertools
 import json
 import logging
 import os
@@ -141,8 +145,9 @@ class ReplayBuffer:
         self.on_failed: list[Callable[[str], None]] = []
         self.staged_bytes = 0  # over every open stream, under self.lock
         self.open_files = 0  # held by batches in flight, under self.lock
-        self._draw_cache: tuple[int, Catalog, Callable] | None = None
+        self._draw_cache: tuple[tuple, Catalog, Callable] | None = None
         self._journal_seq = self._restore()
+        self._durable_id = self.counters["next_id"]  # sampling sees ids below: journaled ones
         self.journal = Journal(self.dir.journal_path(self._journal_seq))
 
     # ----- start-up
@@ -261,8 +266,9 @@ class ReplayBuffer:
                 if stream.insert_id:
                     record["inserts"] = [[stream.insert_id, len(stream.staged), len(kept)]]
             self._append_or_roll_back(record, undo, paths)
-            if stream.insert_id:
-                with self.lock:
+            with self.lock:
+                self._durable_id = self.counters["next_id"]
+                if stream.insert_id:
                     self._remember(stream.insert_id, len(stream.staged), len(kept))
             for episode_id in evicted:  # journaled as gone: a file left over is deleted on start
                 remove_quietly(self.dir.episode_path(episode_id))
@@ -366,6 +372,10 @@ class ReplayBuffer:
             if self._blocked_reason():
                 return None
             catalog, draw = self._draw()
+            if not len(catalog.ids):  # only episodes of a commit still being journaled
+                if self.limiter.enabled:
+                    return None
+                raise FailedPrecondition("the buffer is empty; insert episodes before sampling")
             positions = draw(rng, batch_size)
             ids, steps = catalog.ids[positions], catalog.steps[positions]
             files, rows_file = np.unique(ids, return_inverse=True)
@@ -413,14 +423,18 @@ class ReplayBuffer:
                                     "(--max-batch-mb)")
 
     def _draw(self) -> tuple[Catalog, Callable]:
-        if self._draw_cache is None or self._draw_cache[0] != self.index.version:
-            entries = self.index.entries.values()
+        """The catalog of durable episodes (a commit's own appear once journaled; the ids are
+        ascending, so they are a prefix of the index) and its draw function, cached."""
+        version = (self.index.version, self._durable_id)
+        if self._draw_cache is None or self._draw_cache[0] != version:
+            entries = list(itertools.takewhile(lambda e: e.id < self._durable_id,
+                                               self.index.entries.values()))
             catalog = Catalog(
                 ids=np.fromiter((e.id for e in entries), np.int64, len(entries)),
                 steps=np.fromiter((e.steps for e in entries), np.int64, len(entries)),
                 ret=np.fromiter((e.ret for e in entries), np.float64, len(entries)),
                 score=np.fromiter((e.score for e in entries), np.float64, len(entries)))
-            self._draw_cache = (self.index.version, catalog, self.selector.prepare(catalog))
+            self._draw_cache = (version, catalog, self.selector.prepare(catalog))
         return self._draw_cache[1:]
 
     def sequence_bytes(self, length: int) -> int:

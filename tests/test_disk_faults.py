@@ -8,6 +8,7 @@ SIGTERM exit 0), and a restart holds exactly the acknowledged episodes.
 
 import subprocess
 import sys
+import threading
 
 import grpc
 import numpy as np
@@ -175,3 +176,31 @@ def test_a_real_file_size_limit(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_sampling_never_sees_an_episode_before_it_is_journaled(start_faulty_server):
+    """The journal sync is slow and then fails: while it runs, samplers must not draw the
+    episode (its insert is then refused, so it was never stored)."""
+    server = start_faulty_server(capacity=10_000)
+    with server.client(retries=0) as client:
+        client.insert([make_episode(10, tag=1) for _ in range(3)])
+        server.faults.set({"op": "fdatasync", "path": "journal-", "delay": 1.0, "errno": "EIO",
+                           "times": 1, "fired": "sync"})
+        errors = []
+
+        def insert_new():
+            try:
+                client.insert([make_episode(10, tag=99)])
+            except grpc.RpcError as e:
+                errors.append(e.code())
+
+        thread = threading.Thread(target=insert_new)
+        thread.start()
+        server.faults.wait_fired("sync")
+        tags = np.concatenate([b["tag"] for b in client.sample(16, 5, num_batches=20)])
+        thread.join()
+        assert errors == [grpc.StatusCode.UNAVAILABLE]
+        assert set(np.unique(tags)) == {1}
+        client.insert([make_episode(10, tag=98)])
+        tags = np.concatenate([b["tag"] for b in client.sample(16, 5, num_batches=20)])
+        assert 98 in tags and 99 not in tags
