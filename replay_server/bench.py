@@ -1,4 +1,5 @@
-"""`python -m replay_server.bench [--quick] [--out docs/bench/replay_server.json]`.
+"""`python -m replay_server.bench [--quick] [--out docs/bench/replay_server.json]`,
+`python -m replay_server.bench --soak MINUTES [--out docs/bench/replay_server_soak.json]`.
 
 Measures the real server (a subprocess on a free port, temp data dir) against
 plain grpcio over loopback in the same run, since the machine is shared and
@@ -8,13 +9,18 @@ against the mean of raw runs at the start and at the end.
 Settings: FIFO admission, uniform sampling, capacity 50k steps (500 episodes)
 for pixels and 200k steps (2000 episodes) for symbolic observations; each
 server is filled to capacity before timing, so every timed insert evicts.
-MB = 1e6 bytes of array payload.
+MB = 1e6 bytes of array payload. Sample latency: the wait for each next batch of a
+stream whose reader does nothing else.
+
+The soak is described in `soak`'s docstring.
 """
 
 import argparse
 import contextlib
 import datetime
+import itertools
 import json
+import math
 import multiprocessing as mp
 import os
 import platform
@@ -23,8 +29,10 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import google.protobuf
@@ -33,9 +41,11 @@ import numpy as np
 from tqdm import tqdm
 
 from replay_server.admission import ADMISSIONS
+from replay_server.buffer import BufferConfig, ReplayBuffer
 from replay_server.client import ReplayClient
 from replay_server.embedding import EpisodeEmbedder
 from replay_server.index import Entry, Index
+from replay_server.proto import replay_pb2, replay_pb2_grpc
 
 T = 100
 OBS_SHAPES = {"pixel": (64, 64, 3), "symbolic": (7, 7, 3)}
@@ -45,6 +55,8 @@ MESSAGE_LIMIT = 16 << 20
 RAW_MESSAGE = 1 << 20
 TARGET = 0.70
 MB = 1e6
+EVICTION_CAPACITY = 20_000
+WRITERS_UNDER_LOAD = 2
 _CTX = mp.get_context("spawn")  # grpc does not survive fork
 
 
@@ -64,22 +76,42 @@ def nbytes(arrays: dict[str, np.ndarray]) -> int:
 @contextlib.contextmanager
 def replay_server(kind: str, fsync: bool):
     """Yields the address of a fresh server process; SIGTERM and rm -r afterwards."""
-    data_dir = tempfile.mkdtemp(prefix="replay-bench-")
-    cmd = [sys.executable, "-m", "replay_server", "--port", "0", "--data-dir", data_dir,
-           "--capacity-steps", str(CAPACITY[kind]), "--admission", "fifo",
-           "--sampling", "uniform", "--log-level", "WARNING"] + ([] if fsync else ["--no-fsync"])
+    flags = ["--admission", "fifo", "--sampling", "uniform"] + ([] if fsync else ["--no-fsync"])
+    with server_process(CAPACITY[kind], *flags) as server:
+        yield server.address
+
+
+@dataclass
+class ServerProcess:
+    proc: subprocess.Popen
+    address: str
+    data_dir: Path
+
+    def stop(self) -> int:
+        """SIGTERM; the exit status."""
+        self.proc.send_signal(signal.SIGTERM)
+        return self.proc.wait(timeout=60)
+
+
+@contextlib.contextmanager
+def server_process(capacity: int, *flags: str):
+    """A fresh server on a temp data dir (stopped, if still running, and removed after)."""
+    data_dir = Path(tempfile.mkdtemp(prefix="replay-bench-"))
+    cmd = [sys.executable, "-m", "replay_server", "--port", "0", "--data-dir", str(data_dir),
+           "--capacity-steps", str(capacity), "--log-level", "WARNING", *flags]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()
         if "listening on" not in line:
             raise RuntimeError(f"server did not start: {line!r}")
-        address = line.split()[-1]
-        with ReplayClient(address) as client:
+        server = ServerProcess(proc, line.split()[-1], data_dir)
+        with ReplayClient(server.address) as client:
             client.wait_ready()
-        yield address
+        yield server
     finally:
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=60)
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=60)
         shutil.rmtree(data_dir, ignore_errors=True)
 
 
@@ -254,12 +286,291 @@ def measure_admission(kind: str, episodes: int, stored: int = 2000) -> dict:
     return result
 
 
+def measure_eviction(capacity: int = EVICTION_CAPACITY) -> dict:
+    """Seconds to offer one capacity-step episode to a rule whose buffer is full of one-step
+    episodes (so it evicts all or most of them); coverage with 8-float embeddings."""
+    rng = np.random.default_rng(0)
+    result = {}
+    for name in ("fifo", "reservoir", "random-evict", "coverage"):
+        vectors = rng.standard_normal((capacity + 1, 8)).astype(np.float32)
+        embeddings = vectors / np.linalg.norm(vectors, axis=1, keepdims=True)
+        if name != "coverage":
+            embeddings = [None] * (capacity + 1)
+        rule, index = ADMISSIONS[name](capacity, seed=0), Index()
+        start = time.perf_counter()
+        for i in range(capacity):
+            rule.offer(Entry(i, 1, {}, 0.0, 0.0, embedding=embeddings[i]), index)
+        filled = time.perf_counter()
+        evicted = rule.offer(Entry(capacity, capacity, {}, 0.0, 0.0,
+                                   embedding=embeddings[capacity]), index)
+        result[name] = {"seconds": time.perf_counter() - filled, "evicted": len(evicted),
+                        "fill_seconds": filled - start}
+    for row in result.values():
+        row["vs_fifo"] = row["seconds"] / result["fifo"]["seconds"]
+    return result
+
+
+def stream_latencies_ms(address: str, duration: float) -> np.ndarray:
+    with ReplayClient(address, max_message_bytes=MESSAGE_LIMIT) as client:
+        with client.sample(BATCH, LENGTH, prefetch=1) as batches:
+            next(batches)
+            latencies, end = [], time.monotonic() + duration
+            while (start := time.monotonic()) < end:
+                next(batches)
+                latencies.append(time.monotonic() - start)
+    return np.array(latencies) * 1e3
+
+
+def percentiles(latencies_ms) -> dict:
+    return {"count": len(latencies_ms), "p50_ms": float(np.percentile(latencies_ms, 50)),
+            "p99_ms": float(np.percentile(latencies_ms, 99))}
+
+
+def measure_sample_under_inserts(duration: float) -> dict:
+    """Pixel sample latency on a full durable server, alone and while WRITERS_UNDER_LOAD
+    processes insert 32 pixel episodes (39 MB) per call: large commits."""
+    writers, per_call = WRITERS_UNDER_LOAD, 32
+    flags = ("--admission", "fifo", "--sampling", "uniform")
+    with server_process(CAPACITY["pixel"], *flags) as server:
+        fill(server.address, "pixel")
+        idle = stream_latencies_ms(server.address, duration)
+        with ThreadPoolExecutor(1) as pool, ReplayClient(server.address) as client:
+            received = client.info()["episodes_received"]
+            inserts = pool.submit(run_writers, server.address, "pixel", writers, per_call,
+                                  duration + 2)
+            while client.info()["episodes_received"] == received:  # the writers' start-up
+                time.sleep(0.05)
+            busy = stream_latencies_ms(server.address, duration)
+            insert = inserts.result()
+    result = {"idle": percentiles(idle), "inserting": percentiles(busy),
+              "writers": writers, "episodes_per_call": per_call, "insert_p50_ms": insert["p50_ms"]}
+    for key in ("p50_ms", "p99_ms"):
+        result[f"ratio_{key[:3]}"] = result["inserting"][key] / result["idle"][key]
+    return result
+
+
+# ----- soak: many writers and samplers on one durable server for minutes
+
+SOAK_WRITERS, SOAK_SAMPLERS = 32, 4
+SOAK_CAPACITY = 5000 * T  # symbolic episodes: full within the first minute
+SOAK_SAMPLES_PER_INSERT = 0.5
+SOAK_BATCH = (16, 32)
+SOAK_WAIT_S = 0.5
+RSS_TARGET = 0.05
+
+
+@dataclass
+class SoakLog:
+    """What the worker threads record (appends from many threads are atomic under the GIL)."""
+    stop: threading.Event = field(default_factory=threading.Event)
+    sent: set = field(default_factory=set)
+    acked: dict = field(default_factory=dict)  # uid -> (sent, acknowledged), monotonic s
+    insert_ms: list = field(default_factory=list)
+    sample_ms: list = field(default_factory=list)
+    waiting_ms: list = field(default_factory=list)
+    limiter_timeouts: list = field(default_factory=list)
+    errors: list = field(default_factory=list)
+    streams: list = field(default_factory=list)  # the samplers' calls, cancelled at the end
+
+    def error(self, where: str, e: Exception) -> None:
+        if not (self.stop.is_set() and isinstance(e, grpc.RpcError)
+                and e.code() == grpc.StatusCode.CANCELLED):
+            detail = f"{e.code().name}: {e.details()}" if isinstance(e, grpc.RpcError) else repr(e)
+            self.errors.append(f"{where}: {detail}")
+
+
+def _soak_writer(address: str, number: int, log: SoakLog) -> None:
+    rng = np.random.default_rng(number)
+    pool = [make_episode("symbolic", rng) for _ in range(4)]
+    with ReplayClient(address, retries=0) as client:
+        for n in itertools.count():
+            if log.stop.is_set():
+                return
+            uid = f"w{number:02d}-{n:07d}"
+            log.sent.add(uid)
+            sent = time.monotonic()
+            try:
+                client.insert([pool[n % len(pool)]], metadata={"uid": uid}, timeout=60)
+            except Exception as e:
+                log.error(f"insert {uid}", e)
+                continue
+            log.acked[uid] = (sent, time.monotonic())
+            log.insert_ms.append((log.acked[uid][1] - sent) * 1e3)
+
+
+def _soak_sampler(stub, log: SoakLog) -> None:
+    """Streams batches until cancelled, waiting on the rate limiter as long as it takes."""
+    batch, length = SOAK_BATCH
+    stream = stub.SampleSequences(replay_pb2.SampleSequencesRequest(
+        batch_size=batch, sequence_length=length))
+    log.streams.append(stream)
+    try:
+        start = time.monotonic()
+        for _ in stream:
+            log.sample_ms.append((time.monotonic() - start) * 1e3)
+            start = time.monotonic()
+    except Exception as e:
+        log.error("sampler", e)
+
+
+def _waiting_sampler(stub, log: SoakLog) -> None:
+    """One batch per call, each waiting at most SOAK_WAIT_S for the rate limiter."""
+    batch, length = SOAK_BATCH
+    request = replay_pb2.SampleSequencesRequest(batch_size=batch, sequence_length=length,
+                                                num_batches=1, timeout_seconds=SOAK_WAIT_S)
+    while not log.stop.is_set():
+        start = time.monotonic()
+        try:
+            list(stub.SampleSequences(request, timeout=60))
+            log.waiting_ms.append((time.monotonic() - start) * 1e3)
+        except grpc.RpcError as e:
+            if e.code() == grpc.StatusCode.DEADLINE_EXCEEDED:
+                log.limiter_timeouts.append(time.monotonic() - start)
+            else:
+                log.error("waiting sampler", e)
+
+
+def _usage(pid: int, elapsed: float, log: SoakLog) -> dict:
+    status = Path(f"/proc/{pid}/status").read_text()
+    rss_kb = int(next(line for line in status.splitlines() if line.startswith("VmRSS:")).split()[1])
+    return {"minute": elapsed / 60, "rss_MB": rss_kb / 1024, "fds": len(os.listdir(f"/proc/{pid}/fd")),
+            "acknowledged": len(log.acked), "batches": len(log.sample_ms), "errors": len(log.errors)}
+
+
+def soak(minutes: float) -> dict:
+    """SOAK_WRITERS threads each insert one symbolic T-step episode per call, tagged with
+    metadata uid, no retries; SOAK_SAMPLERS threads stream 16x32 batches with no timeout;
+    one more sampler asks for one batch per call, waiting at most SOAK_WAIT_S (its
+    DEADLINE_EXCEEDEDs are counted as limiter timeouts, not errors). The server: durable
+    (fsync), FIFO, uniform, --samples-per-insert SOAK_SAMPLES_PER_INSERT, which the samplers
+    together outrun, so they wait on the rate limiter; capacity SOAK_CAPACITY steps, full
+    within the first minute, after which FIFO evicts and the index keeps its size, so RSS
+    growth after the first minute is a leak (target < RSS_TARGET).
+
+    Threads, not processes: the server is the bottleneck (2 cores here; 32 threads gave 308-330
+    episodes/s, 4 processes x 8 threads 322-352, within noise), and processes would cost
+    ~100 MB each. At the end the server gets SIGTERM (it must exit 0) and its data dir is opened
+    in-process; every acknowledged episode FIFO must keep is checked by uid (`verify_soak`)."""
+    seconds = minutes * 60
+    log = SoakLog()
+    flags = ("--admission", "fifo", "--sampling", "uniform",
+             "--samples-per-insert", str(SOAK_SAMPLES_PER_INSERT))
+    with server_process(SOAK_CAPACITY, *flags) as server:
+        channel = grpc.insecure_channel(server.address, _limits())
+        stub = replay_pb2_grpc.ReplayServiceStub(channel)
+        threads = ([threading.Thread(target=_soak_writer, args=(server.address, n, log))
+                    for n in range(SOAK_WRITERS)]
+                   + [threading.Thread(target=_soak_sampler, args=(stub, log))
+                      for _ in range(SOAK_SAMPLERS)]
+                   + [threading.Thread(target=_waiting_sampler, args=(stub, log))])
+        usage = [_usage(server.proc.pid, 0.0, log)]
+        start = time.monotonic()
+        for thread in threads:
+            thread.start()
+        _soak_progress(server.proc.pid, start, seconds, log, usage)
+        log.stop.set()
+        for stream in log.streams:
+            stream.cancel()
+        for thread in threads:
+            thread.join(timeout=120)
+        info = stub.GetInfo(replay_pb2.GetInfoRequest(), timeout=30)
+        channel.close()
+        exit_code = server.stop()
+        verify = verify_soak(log, server.data_dir)
+    after_first = [u for u in usage if u["minute"] >= 1]
+    growth = (after_first[-1]["rss_MB"] / after_first[0]["rss_MB"] - 1
+              if len(after_first) >= 2 else None)
+    return {
+        "minutes": minutes, "errors": len(log.errors), "error_examples": sorted(set(log.errors))[:20],
+        "exit_code": exit_code, "acknowledged": len(log.acked), "insert": percentiles(log.insert_ms),
+        "sample": percentiles(log.sample_ms), "waiting_sampler": {
+            **percentiles(log.waiting_ms or [0.0]), "limiter_timeouts": len(log.limiter_timeouts)},
+        "samples_per_insert_achieved": info.steps_sampled / max(1, info.steps_received),
+        "usage": usage, "rss_growth_after_first_minute": growth, "verify": verify,
+        "settings": {"writers": SOAK_WRITERS, "samplers": SOAK_SAMPLERS, "waiting_samplers": 1,
+                     "T": T, "kind": "symbolic", "capacity_steps": SOAK_CAPACITY,
+                     "samples_per_insert": SOAK_SAMPLES_PER_INSERT, "batch": SOAK_BATCH,
+                     "waiting_timeout_s": SOAK_WAIT_S, "admission": "fifo", "fsync": True},
+        "machine": machine()}
+
+
+def _soak_progress(pid: int, start: float, seconds: float, log: SoakLog, usage: list) -> None:
+    """A progress bar with rates, and a usage row each minute and at the end."""
+    with tqdm(total=round(seconds), unit="s", desc="soak", file=sys.stderr) as bar:
+        last = (0, 0)
+        while (elapsed := time.monotonic() - start) < seconds:
+            time.sleep(min(1.0, seconds - elapsed))
+            elapsed = time.monotonic() - start
+            if elapsed // 60 >= len(usage) or elapsed >= seconds:
+                usage.append(_usage(pid, elapsed, log))
+            now = (len(log.acked), len(log.sample_ms))
+            bar.set_postfix_str(f"{now[0] - last[0]} ins/s, {now[1] - last[1]} batches/s, "
+                                f"{len(log.errors)} errors, {usage[-1]['rss_MB']:.0f} MB RSS")
+            bar.update(round(elapsed) - bar.n)
+            last = now
+
+
+def verify_soak(log: SoakLog, data_dir: Path) -> dict:
+    """Checks the stored uids against what FIFO must keep: every acknowledged episode while the
+    buffer is not full; once it is, every one sent after some stored episode had been
+    acknowledged (so committed after it; FIFO evicts in commit order)."""
+    buffer = ReplayBuffer(BufferConfig(capacity_steps=SOAK_CAPACITY, admission="fifo"), data_dir)
+    try:
+        stored = {e.metadata.get("uid") for e in buffer.index.entries.values()}
+        full = buffer.index.num_steps > SOAK_CAPACITY - T
+    finally:
+        buffer.close()
+    kept_acks = [log.acked[uid][1] for uid in stored if uid in log.acked]
+    oldest_kept_ack = min(kept_acks, default=math.inf)
+    must_keep = [uid for uid, (sent, _) in log.acked.items() if not full or sent > oldest_kept_ack]
+    lost = sorted(uid for uid in must_keep if uid not in stored)
+    return {"stored": len(stored), "buffer_full": full, "must_keep": len(must_keep),
+            "evicted_by_fifo": sum(uid not in stored for uid in log.acked), "lost": len(lost),
+            "lost_examples": lost[:10], "phantom": len(stored - log.sent)}
+
+
+def render_soak(report: dict) -> str:
+    verify, growth = report["verify"], report["rss_growth_after_first_minute"]
+    usage = report["usage"]
+    fd_growth = usage[-1]["fds"] - next((u["fds"] for u in usage if u["minute"] >= 1), usage[-1]["fds"])
+    checks = [
+        ["errors", report["errors"], report["errors"] == 0],
+        ["SIGTERM exit code", report["exit_code"], report["exit_code"] == 0],
+        ["acknowledged episodes", report["acknowledged"], None],
+        ["stored at the end", verify["stored"], None],
+        ["evicted by FIFO (full buffer)", verify["evicted_by_fifo"], None],
+        ["acknowledged that FIFO must keep", verify["must_keep"], None],
+        ["... of them lost", verify["lost"], verify["lost"] == 0],
+        ["stored but never sent", verify["phantom"], verify["phantom"] == 0],
+        ["insert p50 / p99 ms", f"{report['insert']['p50_ms']:.1f} / {report['insert']['p99_ms']:.1f}", None],
+        ["sample p50 / p99 ms (streams)", f"{report['sample']['p50_ms']:.1f} / "
+                                          f"{report['sample']['p99_ms']:.1f}", None],
+        ["waiting sampler batches / limiter timeouts", f"{report['waiting_sampler']['count']} / "
+                                                      f"{report['waiting_sampler']['limiter_timeouts']}", None],
+        ["samples per insert achieved", f"{report['samples_per_insert_achieved']:.2f}", None],
+        [f"RSS growth after minute 1 (< {RSS_TARGET:.0%})", "n/a (< 2 minutes)" if growth is None
+         else f"{growth:+.1%}", None if growth is None else growth < RSS_TARGET],
+        ["open fds growth after minute 1", fd_growth, None]]
+    verdict = {True: "PASS", False: "FAIL", None: ""}
+    lines = [table(f"soak, {report['minutes']:g} min: {SOAK_WRITERS} writers, {SOAK_SAMPLERS} "
+                   f"samplers + 1 waiting, durable FIFO server", ["check", "value", ""],
+                   [[name, value, verdict[ok]] for name, value, ok in checks]),
+             table("server each minute", ["minute", "RSS MB", "open fds", "acknowledged",
+                                          "batches", "errors"],
+                   [[f"{u['minute']:.1f}", u["rss_MB"], u["fds"], u["acknowledged"], u["batches"],
+                     u["errors"]] for u in usage])]
+    if report["error_examples"]:
+        lines.append("\nerrors (distinct, first 20):\n  " + "\n  ".join(report["error_examples"]))
+    return "\n".join(lines)
+
+
 # ----- the run and the report
 
 def run(quick: bool) -> dict:
     duration = 1.0 if quick else 6.0
     per_calls = {"pixel": (1, 8, 32), "symbolic": (1,)}
-    steps = 2 * sum(2 * len(p) + 1 for p in per_calls.values()) + 2 + 2 + 1  # raw, adm., disk
+    # each kind's servers, then raw x2, admission x2, disk, sample under inserts, eviction
+    steps = 2 * sum(2 * len(p) + 1 for p in per_calls.values()) + 2 + 2 + 1 + 1 + 1
     report = {"insert": [], "sample": [], "raw_runs": []}
     with tqdm(total=steps, desc="bench", file=sys.stderr) as bar:
         bar.set_postfix_str("raw grpc")
@@ -285,6 +596,12 @@ def run(quick: bool) -> dict:
             report.setdefault("admission", {})[kind] = measure_admission(
                 kind, episodes=10 if quick else (60 if kind == "pixel" else 500))
             bar.update()
+        bar.set_postfix_str("sample under inserts")
+        report["sample_under_inserts"] = measure_sample_under_inserts(duration)
+        bar.update()
+        bar.set_postfix_str("eviction")
+        report["eviction"] = measure_eviction()
+        bar.update()
         bar.set_postfix_str("raw disk")
         report["disk"] = {"write_MBps": measure_disk(duration, fsync=False),
                           "write_fdatasync_MBps": measure_disk(duration, fsync=True)}
@@ -299,12 +616,16 @@ def run(quick: bool) -> dict:
                           "capacity_steps": CAPACITY, "admission": "fifo", "sampling": "uniform",
                           "sample_batch": [BATCH, LENGTH], "raw_message_bytes": RAW_MESSAGE,
                           "message_limit_bytes": MESSAGE_LIMIT, "quick": quick}
-    report["machine"] = {"cpu_count": os.cpu_count(), "cpus_usable": len(os.sched_getaffinity(0)),
-                         "platform": platform.platform(), "python": platform.python_version(),
-                         "grpcio": grpc.__version__, "protobuf": google.protobuf.__version__,
-                         "numpy": np.__version__,
-                         "date": datetime.datetime.now(datetime.timezone.utc).isoformat()}
+    report["machine"] = machine()
     return report
+
+
+def machine() -> dict:
+    return {"cpu_count": os.cpu_count(), "cpus_usable": len(os.sched_getaffinity(0)),
+            "platform": platform.platform(), "python": platform.python_version(),
+            "grpcio": grpc.__version__, "protobuf": google.protobuf.__version__,
+            "numpy": np.__version__,
+            "date": datetime.datetime.now(datetime.timezone.utc).isoformat()}
 
 
 def ratios(report: dict) -> list[dict]:
@@ -334,7 +655,7 @@ def table(title: str, header: list[str], rows: list[list]) -> str:
 
 
 def render(report: dict) -> str:
-    raw, adm = report["raw"], report["admission"]
+    raw, adm, under = report["raw"], report["admission"], report["sample_under_inserts"]
     return "\n".join([
         table("raw grpcio, 1 MiB bytes messages (start of run, end of run, mean)",
               ["direction", "start", "end", "mean MB/s"],
@@ -357,6 +678,18 @@ def render(report: dict) -> str:
               [[rule, kind, adm[kind][rule]["embed_us"], adm[kind][rule]["offer_us"],
                 adm[kind][rule]["total_us"]] for rule in ("reservoir", "coverage")
                for kind in adm]),
+        table(f"sample {BATCH}x{LENGTH} pixel latency, durable server at capacity: alone, then "
+              f"while {report['sample_under_inserts']['writers']} writers insert "
+              f"{report['sample_under_inserts']['episodes_per_call']} episodes per call",
+              ["", "batches", "p50 ms", "p99 ms"],
+              [[label, under[label]["count"], under[label]["p50_ms"], under[label]["p99_ms"]]
+               for label in ("idle", "inserting")]
+              + [["ratio", "", f"{under['ratio_p50']:.2f}", f"{under['ratio_p99']:.2f}"]]),
+        table(f"eviction: one {EVICTION_CAPACITY}-step episode offered to a buffer full of "
+              f"{EVICTION_CAPACITY} one-step episodes", ["rule", "evicted", "seconds", "x fifo",
+                                                          "fill s"],
+              [[rule, r["evicted"], f"{r['seconds']:.4f}", f"{r['vs_fifo']:.1f}",
+                r["fill_seconds"]] for rule, r in report["eviction"].items()]),
         table(f"ratios against mean raw grpcio stream (target >= {TARGET:.2f})", ["case", "ratio", ""],
               [[r["case"], f"{r['ratio']:.2f}", r["verdict"]] for r in report["ratios"]]),
     ])
@@ -365,10 +698,20 @@ def render(report: dict) -> str:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m replay_server.bench", description=__doc__)
     parser.add_argument("--quick", action="store_true", help="a few seconds per phase")
-    parser.add_argument("--out", type=Path, default=Path("docs/bench/replay_server.json"))
+    parser.add_argument("--soak", type=float, metavar="MINUTES",
+                        help="run the soak instead (see `soak` in this module) for MINUTES")
+    parser.add_argument("--out", type=Path, help="default: docs/bench/replay_server.json, with "
+                        "--soak docs/bench/replay_server_soak.json")
     args = parser.parse_args(argv)
-    report = run(args.quick)
-    print(render(report))
+    if args.soak:
+        report = soak(args.soak)
+        text = render_soak(report)
+        args.out = args.out or Path("docs/bench/replay_server_soak.json")
+    else:
+        report = run(args.quick)
+        text = render(report)
+        args.out = args.out or Path("docs/bench/replay_server.json")
+    print(text)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2) + "\n")
     print(f"\nwrote {args.out}")
