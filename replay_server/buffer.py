@@ -74,6 +74,7 @@ class BufferConfig:
     stage_factor: float = 2.0  # a stream stages <= factor x capacity bytes + one episode
     dedup_window: int = 10_000  # insert ids remembered for exactly-once retries
     max_sample_files: int = 4096  # episode files open at once for batches in flight
+    max_staged_bytes: int = 4 << 30  # all open insert streams together, whatever the signature
     signature: Signature | None = field(default=None, compare=False)
 
     def __post_init__(self):
@@ -93,6 +94,7 @@ class BufferConfig:
             "stage_factor": self.stage_factor > 0,
             "dedup_window": self.dedup_window >= 0,
             "max_sample_files": self.max_sample_files > 0,
+            "max_staged_bytes": self.max_staged_bytes > 0,
         }
         for name, ok in checks.items():
             if not ok:
@@ -218,18 +220,21 @@ class ReplayBuffer:
 
     def capacity_bytes(self, signature: Signature) -> int:
         """The most the buffer's episode files can take on disk with this signature: a full
-        buffer of one-step episodes (each file's header, alignment and trailer included)."""
-        return self.config.capacity_steps * episode_layout(signature, 1).size if signature else 0
+        buffer of one-step episodes (each file's header, alignment and trailer included),
+        twice the capacity under reservoir admission, whose capacity is soft (admission.py)."""
+        steps = self.config.capacity_steps * (2 if self.config.admission == "reservoir" else 1)
+        return steps * episode_layout(signature, 1).size if signature else 0
 
     def reserve_staging(self, nbytes: int, signature: Signature, where: str) -> None:
         """Counts a stream's staged bytes against the limit for all streams together."""
-        limit = 2 * self.config.stage_factor * self.capacity_bytes(signature) + nbytes
+        limit = min(2 * self.config.stage_factor * self.capacity_bytes(signature) + nbytes,
+                    self.config.max_staged_bytes)
         with self.lock:
             if self.staged_bytes + nbytes > limit:
                 raise ResourceExhausted(
                     f"{where}: open insert streams already stage {self.staged_bytes} bytes; "
                     f"with {nbytes} more they would pass {limit:.0f} (2 x --stage-factor x "
-                    "the buffer's capacity in bytes, plus one episode)")
+                    "the buffer's capacity in bytes plus one episode, at most --max-staged-mb)")
             self.staged_bytes += nbytes
 
     def release_staging(self, nbytes: int) -> None:
@@ -259,12 +264,13 @@ class ReplayBuffer:
                 evicted = self._offer(stream.staged, first_id)
                 kept = [e.entry for e in stream.staged if e.entry.id in self.index.entries]
                 self.signature = stream.signature
-                record = {"signature": signature_json(stream.signature),
-                          "entries": [e.to_json() for e in kept],
+                record = {"entries": [e.to_json() for e in kept],
                           "evicted": [i for i in evicted if i < first_id],
                           "counters": dict(self.counters), "admission": self.admission.state()}
                 if stream.insert_id:
                     record["inserts"] = [[stream.insert_id, len(stream.staged), len(kept)]]
+                if undo[3] is None:  # the first commit fixes it; snapshots carry it on
+                    record["signature"] = signature_json(stream.signature)
             self._append_or_roll_back(record, undo, paths)
             with self.lock:
                 self._durable_id = self.counters["next_id"]
@@ -277,7 +283,7 @@ class ReplayBuffer:
         if snapshot_due:
             try:
                 self.checkpoint()
-            except ReplayError as e:  # the commit is durable regardless; the journal goes on
+            except (ReplayError, OSError) as e:  # the commit is durable; the journal goes on
                 log.error("automatic snapshot failed (%s); the journal keeps growing", e)
         return len(stream.staged), len(kept), False
 
@@ -360,7 +366,8 @@ class ReplayBuffer:
     def sample(self, batch_size: int, length: int, rng: np.random.Generator,
                message_bytes: int) -> "SampledRows | None":
         """Chooses one batch's sequences (read them with the returned `SampledRows`, then close
-        it), or None while the rate limiter holds sampling back."""
+        it), or None while the rate limiter holds sampling back or every stored episode is
+        one of a commit still being journaled."""
         self.check_sample_request(batch_size, length)
         with self.lock:
             if self.closing:
@@ -372,10 +379,8 @@ class ReplayBuffer:
             if self._blocked_reason():
                 return None
             catalog, draw = self._draw()
-            if not len(catalog.ids):  # only episodes of a commit still being journaled
-                if self.limiter.enabled:
-                    return None
-                raise FailedPrecondition("the buffer is empty; insert episodes before sampling")
+            if not len(catalog.ids):  # only episodes of a commit still being journaled: wait
+                return None
             positions = draw(rng, batch_size)
             ids, steps = catalog.ids[positions], catalog.steps[positions]
             files, rows_file = np.unique(ids, return_inverse=True)
@@ -458,16 +463,14 @@ class ReplayBuffer:
                 "samples_per_insert": self.config.samples_per_insert,
                 "signature": dict(self.signature or {}),
                 **{k: v for k, v in self.counters.items() if k != "next_id"},
-                "metadata_bytes": sum(len(k.encode()) + len(v.encode())
-                                      for e in self.index.entries.values()
-                                      for k, v in e.metadata.items()),
+                "metadata_bytes": self.index.metadata_bytes,
             }
-            episodes, steps = Counter(), Counter()
-            if group_by:
-                for entry in self.index.entries.values():
-                    value = entry.metadata.get(group_by, "")
-                    episodes[value] += 1
-                    steps[value] += entry.steps
+            entries = list(self.index.entries.values()) if group_by else []
+        episodes, steps = Counter(), Counter()  # counted outside the lock: commits go on
+        for entry in entries:
+            value = entry.metadata.get(group_by, "")
+            episodes[value] += 1
+            steps[value] += entry.steps
         groups, size = [], 0
         for value, count in steps.most_common():
             size += 2 * (len(value.encode()) + 16)  # both maps: key, value, framing
@@ -487,7 +490,8 @@ class ReplayBuffer:
                 "max_metadata_keys": self.config.max_metadata_keys,
                 "max_metadata_bytes": self.config.max_metadata_bytes,
                 "max_stream_bytes": int(self.config.stage_factor * capacity),
-                "max_staged_bytes": int(2 * self.config.stage_factor * capacity),
+                "max_staged_bytes": min(int(2 * self.config.stage_factor * capacity),
+                                        self.config.max_staged_bytes),
                 "dedup_window": self.config.dedup_window}
 
     def checkpoint(self) -> Path:
@@ -509,8 +513,11 @@ class ReplayBuffer:
                         "admission": self.admission.state(),
                         "inserts": [[i, *counts] for i, counts in self.inserts.items()],
                     }
-                self.journal.close()
-                self.journal, self._journal_seq = journal, seq
+                old, self.journal, self._journal_seq = self.journal, journal, seq
+                try:
+                    old.close()
+                except OSError as e:  # its records were synced when appended
+                    log.warning("closing journal %s: %s", old.path.name, e)
             try:  # on failure the old snapshot plus both journals still restore everything
                 write_json_atomic(self.dir.snapshot_path, {"journal_seq": seq, **state})
             except OSError as e:

@@ -58,7 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=8,
                    help="threads for blocking work, per pool (inserts; samples)")
     p.add_argument("--max-concurrent-rpcs", type=int, default=1024,
-                   help="RPCs in progress at once; more get RESOURCE_EXHAUSTED")
+                   help="ReplayService calls in progress at once (health aside); more get "
+                   "RESOURCE_EXHAUSTED")
+    p.add_argument("--stall-seconds", type=float, default=60.0,
+                   help="a sample stream whose client takes no message this long is ended")
     p.add_argument("--max-sample-rows", type=int, default=4096, help="largest batch_size")
     p.add_argument("--max-batch-mb", type=float, default=1024.0,
                    help="largest batch (batch_size x sequence bytes), in MiB")
@@ -69,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="metadata bytes (keys and values) per episode")
     p.add_argument("--stage-factor", type=float, default=2.0,
                    help="a stream stages at most this x the capacity in bytes (+ one episode)")
+    p.add_argument("--max-staged-mb", type=float, default=4096.0,
+                   help="all open insert streams together stage at most this, in MiB")
     p.add_argument("--dedup-window", type=int, default=10_000,
                    help="insert ids remembered for exactly-once retries")
     p.add_argument("--grace", type=float, default=10.0, help="seconds to drain on SIGTERM")
@@ -98,6 +103,7 @@ def main(argv: list[str] | None = None) -> None:
                         ("--max-message-mb", 0 < args.max_message_mb <= 2047),
                         ("--max-batch-mb", args.max_batch_mb > 0),
                         ("--max-concurrent-rpcs", args.max_concurrent_rpcs > 0),
+                        ("--stall-seconds", args.stall_seconds > 0),
                         ("--status-interval", args.status_interval > 0)):
         if not value:
             parser.error(f"{flag}: invalid value")
@@ -115,12 +121,14 @@ def main(argv: list[str] | None = None) -> None:
             max_batch_bytes=int(args.max_batch_mb * 2**20),
             max_metadata_keys=args.max_metadata_keys, max_metadata_bytes=args.max_metadata_bytes,
             stage_factor=args.stage_factor, dedup_window=args.dedup_window,
-            max_sample_files=args.max_sample_files, signature=signature)
+            max_sample_files=args.max_sample_files,
+            max_staged_bytes=int(args.max_staged_mb * 2**20), signature=signature)
         _raise_open_files_limit(args.max_sample_files)
         buffer = ReplayBuffer(config, args.data_dir)
         server = ReplayServer(buffer, ServerOptions(
             host=args.host, port=args.port, max_message_bytes=int(args.max_message_mb * 2**20),
-            workers=args.workers, max_concurrent_rpcs=args.max_concurrent_rpcs, auth_token=token,
+            workers=args.workers, max_concurrent_rpcs=args.max_concurrent_rpcs,
+            stall_seconds=args.stall_seconds, auth_token=token,
             tls_cert=tls[0], tls_key=tls[1], seed=args.seed))
     except (ValueError, OSError) as e:
         parser.error(_flag(str(e)))

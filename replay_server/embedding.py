@@ -23,7 +23,10 @@ grids ~0.5 ms. Over half of the image cost is the recurrent 3x3 convolution
 
 With the forget-gate bias of +1 the final cell state mostly reflects the last
 ~10 frames: replacing the first half of a 100-frame episode moves its
-embedding by under 1% of what replacing all of it does.
+embedding by under 1% of what replacing all of it does. So the ConvLSTM runs
+over an episode's last 64 frames only, which bounds its cost per episode
+(~75 ms at 64x64x3), and frames under 16x16 take the MLP path: a client
+choosing tiny frames cannot make the per-frame loop cost ~6 us per byte.
 
 Outputs are bit-identical for the same seed and input on the same machine and
 numpy build; a different BLAS kernel (another CPU) may change the last bits.
@@ -39,6 +42,11 @@ _POOLED = 4  # final cell state is pooled to _POOLED x _POOLED
 _MLP_SIZES = (256, 64)
 _MLP_MAX_INPUTS = 4096  # per-step numbers the MLP sees; larger fields are block-averaged
 _CHUNK_BYTES = 16 << 20  # float32 working memory per chunk of steps
+# The ConvLSTM's cost is per frame, not per byte, so small or many frames are what a client
+# could make expensive: smaller "images" take the vectorised MLP path, and only an episode's
+# last frames are run (its final cell state reflects little more than those anyway).
+_MIN_IMAGE = 16
+_LAST_FRAMES = 64
 _EPS = 1e-12
 
 
@@ -72,7 +80,7 @@ def _l2_normalise(v: np.ndarray) -> np.ndarray:
 class EpisodeEmbedder:
     """Embeds an episode array [T, *field_shape] into a unit vector of length `dim`.
 
-    Image fields (H, W, C) with C in {1, 3, 4} and H, W >= 8 use a ConvLSTM;
+    Image fields (H, W, C) with C in {1, 3, 4} and H, W >= 16 use a ConvLSTM;
     everything else uses a per-step MLP. Smaller "images" such as 7x7x3
     MiniGrid observations are symbolic grids, so they take the MLP path.
     """
@@ -81,7 +89,8 @@ class EpisodeEmbedder:
         self.field_shape = tuple(field_shape)
         rng = np.random.default_rng(seed)
         fs = self.field_shape
-        self.is_image = len(fs) == 3 and fs[2] in (1, 3, 4) and fs[0] >= 8 and fs[1] >= 8
+        self.is_image = (len(fs) == 3 and fs[2] in (1, 3, 4)
+                         and fs[0] >= _MIN_IMAGE and fs[1] >= _MIN_IMAGE)
         if self.is_image:
             height, width, channels = fs
             self._pool = (max(1, height // 16), max(1, width // 16))
@@ -120,7 +129,9 @@ class EpisodeEmbedder:
             raise ValueError(
                 f"expected an episode of shape [{expected}] with T >= 1, got {episode.shape}"
             )
-        return self._convlstm(episode) if self.is_image else self._mlp_features(episode)
+        if self.is_image:
+            return self._convlstm(episode[-_LAST_FRAMES:])
+        return self._mlp_features(episode)
 
     def _chunks(self, episode: np.ndarray) -> Iterator[np.ndarray]:
         return (episode[start:start + self._chunk_steps]

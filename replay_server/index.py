@@ -17,6 +17,9 @@ class Entry:
     embedding: np.ndarray | None = field(default=None, repr=False)  # coverage only
     provisional: bool = False  # coverage: key compared with too few episodes, to be recomputed
 
+    def metadata_bytes(self) -> int:
+        return sum(len(k.encode()) + len(v.encode()) for k, v in self.metadata.items())
+
     def to_json(self) -> dict:
         data = {"id": self.id, "steps": self.steps, "metadata": self.metadata,
                 "score": self.score, "ret": self.ret, "key": self.key}
@@ -48,6 +51,7 @@ class Index:
     def __init__(self):
         self.entries: dict[int, Entry] = {}
         self.num_steps = 0
+        self.metadata_bytes = 0  # keys and values, UTF-8
         self.version = 0  # bumped on every change, so samplers can cache derived arrays
         self._undo: UndoPoint | None = None
 
@@ -56,18 +60,21 @@ class Index:
 
     def add(self, entry: Entry) -> None:
         self.entries[entry.id] = entry
-        self.num_steps += entry.steps
-        self.version += 1
+        self._count(entry, +1)
         if self._undo is not None:
             self._undo.changes.append((True, entry))
 
     def remove(self, episode_id: int) -> Entry:
         entry = self.entries.pop(episode_id)
-        self.num_steps -= entry.steps
-        self.version += 1
+        self._count(entry, -1)
         if self._undo is not None:
             self._undo.changes.append((False, entry))
         return entry
+
+    def _count(self, entry: Entry, sign: int) -> None:
+        self.num_steps += sign * entry.steps
+        self.metadata_bytes += sign * entry.metadata_bytes()
+        self.version += 1
 
     def undo_point(self) -> UndoPoint:
         """Starts recording changes so that `rollback` can undo them; O(1).
@@ -90,10 +97,10 @@ class Index:
         for added, entry in reversed(point.changes):
             if added:
                 del self.entries[entry.id]
-                self.num_steps -= entry.steps
+                self._count(entry, -1)
             else:
                 self.entries[entry.id] = entry
-                self.num_steps += entry.steps
+                self._count(entry, +1)
                 reinserted = True
         if reinserted:  # put back at the end: restore ascending id order
             ordered = sorted(self.entries.items())

@@ -30,22 +30,25 @@ from replay_server.buffer import ReplayBuffer, SampledRows
 from replay_server.errors import DeadlineExceeded, InvalidArgument, ReplayError, Unavailable
 from replay_server.proto import replay_pb2
 from replay_server.staging import InsertStream
-from replay_server.tensors import to_array
+from replay_server.tensors import clip, to_array
 
 log = logging.getLogger("replay_server")
 DEFAULT_CHUNK_BYTES = 1 << 20
+MAX_DETAILS = 4096  # characters of an error message (gRPC refuses trailers over 16 KiB)
 _WAIT_POLL = 1.0  # seconds between checks of a waiting sampler's deadline and cancellation
 
 
 class ReplayServicer:
-    def __init__(self, buffer: ReplayBuffer, max_message_bytes: int, seed: int, workers: int):
+    def __init__(self, buffer: ReplayBuffer, options: "ServerOptions"):
         self.buffer = buffer
-        self.max_message_bytes = max_message_bytes
+        self.max_message_bytes = options.max_message_bytes
+        self._stall_seconds = options.stall_seconds
+        self._max_calls, self._calls = options.max_concurrent_rpcs, 0
         self._streams = itertools.count()
-        self._seed = seed
+        self._seed = options.seed
         self._loop = asyncio.get_running_loop()
-        self._insert_pool = futures.ThreadPoolExecutor(workers, thread_name_prefix="insert")
-        self._sample_pool = futures.ThreadPoolExecutor(workers, thread_name_prefix="sample")
+        self._insert_pool = futures.ThreadPoolExecutor(options.workers, thread_name_prefix="insert")
+        self._sample_pool = futures.ThreadPoolExecutor(options.workers, thread_name_prefix="sample")
         self._changed = asyncio.Event()
         buffer.on_change.append(lambda: self._loop.call_soon_threadsafe(self._wake_samplers))
 
@@ -84,11 +87,11 @@ class ReplayServicer:
         episodes, insert_id = wire.decode_insert_request(data)
         if insert_id:
             stream.set_insert_id(insert_id)
-        if stream.insert_id and self.buffer.duplicate_of(stream.insert_id):
+        if stream.duplicate_of:
             return number + len(episodes)  # a retry of a committed stream: nothing to stage
         for episode in episodes:
             where = f"episodes[{number}]"
-            fields = {name: to_array(t, f"{where}.fields['{name}']")
+            fields = {name: to_array(t, f"{where}.fields['{clip(name)}']")
                       for name, t in episode.fields.items()}
             stream.add(fields, episode.metadata, episode.score, where)
             number += 1
@@ -104,15 +107,47 @@ class ReplayServicer:
             batches = range(request.num_batches) if request.num_batches else itertools.count()
             for batch_index in batches:
                 rows = await self._next_batch(request, rng, limit, context)
+                reading = None  # a chunk being read: the files close once it is done
                 try:
                     per_message = wire.max_rows_per_message(rows.specs(), limit)
                     for start in range(0, request.batch_size, per_message):
-                        await context.write(await self._sample_work(
-                            _chunk, rows, batch_index, start, per_message, request.batch_size))
+                        reading = self._sample_pool.submit(
+                            _chunk, rows, batch_index, start, per_message, request.batch_size)
+                        message = await asyncio.wrap_future(reading)
+                        reading = None
+                        await self._write(context, message)
                 finally:
-                    rows.close()
+                    if reading is None:
+                        rows.close()
+                    else:
+                        reading.add_done_callback(lambda _: rows.close())
         except Exception as e:
             await _abort(context, e)
+
+    async def _write(self, context, message: bytes) -> None:
+        """Sends one message; a client that takes none for --stall-seconds loses the call
+        (its batch holds episode files, which other samplers need)."""
+        try:
+            await asyncio.wait_for(context.write(message), self._stall_seconds)
+        except TimeoutError:
+            raise DeadlineExceeded(f"stream: the client took no message for "
+                                   f"{self._stall_seconds:g} s (--stall-seconds)") from None
+
+    def counted(self, handler):
+        """At most --max-concurrent-rpcs ReplayService calls at once (health is not counted,
+        so probes still answer when clients fill the limit)."""
+        @functools.wraps(handler)
+        async def call(request, context):
+            if self._calls >= self._max_calls:
+                await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                                    f"server: {self._calls} calls in progress, at most "
+                                    f"{self._max_calls} (--max-concurrent-rpcs)")
+            self._calls += 1
+            try:
+                return await handler(request, context)
+            finally:
+                self._calls -= 1
+        return call
 
     def _check_sample_request(self, request) -> int:
         """The request's bounds; returns its message size limit."""
@@ -130,11 +165,16 @@ class ReplayServicer:
         deadline = _deadline(request.timeout_seconds, context)
         while True:
             changed = self._changed  # taken first: a commit after this point wakes the wait
-            rows = await self._sample_work(self.buffer.sample, request.batch_size,
-                                           request.sequence_length, rng, limit)
+            work = self._sample_pool.submit(self.buffer.sample, request.batch_size,
+                                            request.sequence_length, rng, limit)
+            try:
+                rows = await asyncio.wrap_future(work)
+            except asyncio.CancelledError:  # the draw may finish anyway: close what it opened
+                work.add_done_callback(_close_rows)
+                raise
             if rows is not None:
                 return rows
-            reason = self.buffer.blocked_reason() or "the rate limiter"
+            reason = self.buffer.blocked_reason() or "a commit being journaled"
             remaining = None if deadline is None else deadline - time.monotonic()
             if remaining is not None and remaining <= 0:
                 raise DeadlineExceeded(f"rate limiter: {reason}")
@@ -171,6 +211,11 @@ class ReplayServicer:
             pool.shutdown(wait=True)
 
 
+def _close_rows(work: futures.Future) -> None:
+    if not work.cancelled() and work.exception() is None and work.result() is not None:
+        work.result().close()
+
+
 def _parse(message_class, data: bytes):
     """Requests are parsed here, not by gRPC, so a malformed one is INVALID_ARGUMENT."""
     try:
@@ -182,7 +227,7 @@ def _parse(message_class, data: bytes):
 async def _abort(context, error: Exception) -> None:
     """Answers with the error's status; anything else is a bug: logged, INTERNAL."""
     if isinstance(error, ReplayError):
-        await context.abort(error.code, str(error))
+        await context.abort(error.code, clip(str(error), MAX_DETAILS))
     log.exception("unexpected error", exc_info=error)
     await context.abort(grpc.StatusCode.INTERNAL,
                         f"internal error ({type(error).__name__}: {error}); see the server log")
@@ -205,15 +250,17 @@ def _chunk(rows: SampledRows, batch_index: int, start: int, per_message: int,
 def _handlers(servicer: ReplayServicer) -> grpc.GenericRpcHandler:
     """The service's handlers. Requests arrive as bytes (see `_parse`); the two bulk messages
     skip protobuf altogether (wire.py)."""
+    count = servicer.counted
     methods = {
         "InsertEpisodes": grpc.stream_unary_rpc_method_handler(
-            servicer.InsertEpisodes,
+            count(servicer.InsertEpisodes),
             response_serializer=replay_pb2.InsertEpisodesResponse.SerializeToString),
-        "SampleSequences": grpc.unary_stream_rpc_method_handler(servicer.SampleSequences),
+        "SampleSequences": grpc.unary_stream_rpc_method_handler(count(servicer.SampleSequences)),
         "GetInfo": grpc.unary_unary_rpc_method_handler(
-            servicer.GetInfo, response_serializer=replay_pb2.GetInfoResponse.SerializeToString),
+            count(servicer.GetInfo),
+            response_serializer=replay_pb2.GetInfoResponse.SerializeToString),
         "Checkpoint": grpc.unary_unary_rpc_method_handler(
-            servicer.Checkpoint,
+            count(servicer.Checkpoint),
             response_serializer=replay_pb2.CheckpointResponse.SerializeToString),
     }
     return grpc.method_handlers_generic_handler(wire.SERVICE, methods)
@@ -256,6 +303,7 @@ class ServerOptions:
     max_message_bytes: int = 16 << 20
     workers: int = 8  # per pool (inserts, samples)
     max_concurrent_rpcs: int = 1024
+    stall_seconds: float = 60.0
     auth_token: str | None = None
     tls_cert: bytes | None = None
     tls_key: bytes | None = None
@@ -288,10 +336,8 @@ class ReplayServer:
                            ("grpc.max_send_message_length", options.max_message_bytes),
                            ("grpc.so_reuseport", 0)]  # a second server on a busy port must fail
         interceptors = [BearerTokenInterceptor(options.auth_token)] if options.auth_token else []
-        self.server = grpc.aio.server(options=channel_options, interceptors=interceptors,
-                                      maximum_concurrent_rpcs=options.max_concurrent_rpcs)
-        self.servicer = ReplayServicer(self.buffer, options.max_message_bytes, options.seed,
-                                       options.workers)
+        self.server = grpc.aio.server(options=channel_options, interceptors=interceptors)
+        self.servicer = ReplayServicer(self.buffer, options)
         self.server.add_generic_rpc_handlers((_handlers(self.servicer),))
         self.health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)

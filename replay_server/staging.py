@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from replay_server.embedding import EpisodeEmbedder
-from replay_server.errors import InvalidArgument, ResourceExhausted, disk_error
+from replay_server.errors import InvalidArgument, ResourceExhausted, Unavailable, disk_error
 from replay_server.index import Entry
 from replay_server.storage import EpisodeLayout, remove_quietly, write_episode
 from replay_server.tensors import Signature, check_episode, check_metadata, signature_of
@@ -43,7 +43,9 @@ class InsertStream:
         self.signature = buffer.signature
         self.staged: list[StagedEpisode] = []
         self.insert_id = ""
+        self.duplicate_of: tuple[int, int] | None = None  # latched on the stream's first check
         self.staged_bytes = 0
+        self.closed = False  # discarded: a late `add` (a cancelled call's) stages nothing
         self._lock = threading.Lock()
 
     def set_insert_id(self, insert_id: str) -> None:
@@ -53,6 +55,8 @@ class InsertStream:
         if self.insert_id and insert_id != self.insert_id:
             raise InvalidArgument(f"insert_id: {insert_id!r} differs from the stream's first "
                                   f"{self.insert_id!r}")
+        if not self.insert_id:
+            self.duplicate_of = self.buffer.duplicate_of(insert_id)
         self.insert_id = insert_id
 
     def add(self, fields: dict[str, np.ndarray], metadata: dict[str, str], score: float,
@@ -80,6 +84,8 @@ class InsertStream:
                       embedding=embedder(fields[config.coverage_field]) if embedder else None)
         path = self.buffer.dir.incoming / f"{uuid.uuid4().hex}.tmp"
         with self._lock:
+            if self.closed:
+                raise Unavailable("insert stream: already ended (cancelled or failed)")
             self.buffer.reserve_staging(layout.size, signature, where)
             try:
                 write_episode(path, fields, signature, layout, fsync=config.fsync)
@@ -106,11 +112,12 @@ class InsertStream:
     def commit(self) -> tuple[int, int, bool]:
         """See ReplayBuffer.commit; the staged files are moved in or removed either way."""
         with self._lock:
-            if not self.staged:  # nothing sent, or a committed stream's retry (not staged)
-                counts = self.insert_id and self.buffer.duplicate_of(self.insert_id)
-                return (*counts, True) if counts else (0, 0, False)
             try:
-                return self.buffer.commit(self)
+                if self.closed:
+                    raise Unavailable("insert stream: already ended (cancelled or failed)")
+                if self.duplicate_of:  # decided once per stream, even if it leaves the window
+                    return (*self.duplicate_of, True)
+                return self.buffer.commit(self) if self.staged else (0, 0, False)
             finally:
                 self._discard_locked()
 
@@ -119,6 +126,7 @@ class InsertStream:
             self._discard_locked()
 
     def _discard_locked(self) -> None:
+        self.closed = True
         for item in self.staged:
             remove_quietly(item.path)  # after a commit: already moved, nothing to remove
         self.buffer.release_staging(self.staged_bytes)

@@ -31,6 +31,7 @@ EPISODE_TRAILER = b"CDEPEND1"
 ALIGN = 64
 FRAME = struct.Struct("<II")  # payload length, crc32 of the payload
 log = logging.getLogger("replay_server")
+_IOV_MAX = os.sysconf("SC_IOV_MAX")  # buffers one writev takes
 
 
 def _align(n: int, to: int = ALIGN) -> int:
@@ -88,7 +89,7 @@ def _write_all(fd: int, parts: list, size: int) -> None:
     views = [memoryview(p).cast("B") for p in parts if len(p)]
     written = 0
     while views:
-        n = os.writev(fd, views)
+        n = os.writev(fd, views[:_IOV_MAX])
         written += n
         while views and n >= len(views[0]):
             n -= len(views[0])
@@ -243,9 +244,11 @@ class Journal:
             return f"recording its good length failed as well ({e})"
 
     def close(self) -> None:
-        if self._fd >= 0:
-            os.close(self._fd)
-            self._fd = -1
+        """Idempotent; the fd is forgotten before closing, so even a failed close never
+        leaves a number that a later open could reuse."""
+        fd, self._fd = self._fd, -1
+        if fd >= 0:
+            os.close(fd)
 
 
 class DataDir:

@@ -22,6 +22,8 @@ VALID_FIELD = "valid"
 MAX_DIMS = 8
 MAX_DIM = 2**31 - 1
 MAX_ELEMENTS = 2**40
+MAX_FIELDS = 256
+MAX_NAME_BYTES = 256
 
 
 @dataclass(frozen=True)
@@ -48,7 +50,7 @@ def raw_bytes(array: np.ndarray) -> memoryview:
 def to_array(tensor: replay_pb2.Tensor, where: str) -> np.ndarray:
     """A read-only view of the tensor's bytes (no copy), after checking dtype and length."""
     if tensor.dtype not in DTYPES:
-        raise InvalidArgument(f"{where}.dtype: unknown dtype {tensor.dtype!r}; "
+        raise InvalidArgument(f"{where}.dtype: unknown dtype {clip(tensor.dtype)!r}; "
                               f"expected one of {sorted(DTYPES)}")
     shape = tuple(tensor.shape)
     check_shape(shape, f"{where}.shape")
@@ -58,6 +60,11 @@ def to_array(tensor: replay_pb2.Tensor, where: str) -> np.ndarray:
         raise InvalidArgument(f"{where}.data: {len(tensor.data)} bytes, but shape {list(shape)} "
                               f"of {tensor.dtype} needs {expected}")
     return np.frombuffer(tensor.data, dtype=dtype).reshape(shape)
+
+
+def clip(text: str, limit: int = 64) -> str:
+    """A client's string as echoed in an error message: at most `limit` characters."""
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def check_shape(shape: tuple[int, ...], where: str) -> None:
@@ -106,6 +113,12 @@ def check_episode(fields: dict[str, np.ndarray], signature: Signature | None, wh
     """Validates one episode against the signature (None: any); returns its length T."""
     if not fields:
         raise InvalidArgument(f"{where}.fields: an episode needs at least one field")
+    if len(fields) > MAX_FIELDS:
+        raise InvalidArgument(f"{where}.fields: {len(fields)} fields, at most {MAX_FIELDS}")
+    for name in fields:
+        if not 0 < len(name.encode()) <= MAX_NAME_BYTES:
+            raise InvalidArgument(f"{where}.fields: a field name of {len(name.encode())} bytes; "
+                                  f"names have 1 to {MAX_NAME_BYTES}")
     if VALID_FIELD in fields:
         raise InvalidArgument(f"{where}.fields['{VALID_FIELD}']: the name is reserved for "
                               "the padding mask of sampled batches")
@@ -117,7 +130,7 @@ def check_episode(fields: dict[str, np.ndarray], signature: Signature | None, wh
                                   f"the signature is {sorted(signature)}")
     lengths = {}
     for name, array in sorted(fields.items()):
-        field = f"{where}.fields['{name}']"
+        field = f"{where}.fields['{clip(name)}']"
         if array.ndim == 0:
             raise InvalidArgument(f"{field}.shape: needs a leading time dimension")
         lengths[name] = array.shape[0]

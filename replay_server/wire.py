@@ -120,7 +120,7 @@ def _tensor(buf: memoryview) -> TensorView:
     tensor, shape = TensorView(), []
     for field, wire_type, value in _fields(buf):
         if field == 1 and wire_type == LENGTH:
-            tensor.dtype = bytes(value).decode(errors="replace")
+            tensor.dtype = _text(value)
         elif field == 2 and wire_type == LENGTH:  # packed
             pos = 0
             while pos < len(value):
@@ -138,14 +138,20 @@ def _map_entry(buf: memoryview, parse_value: Callable) -> tuple[str, object]:
     key, value = "", parse_value(memoryview(b""))
     for field, wire_type, item in _fields(buf):
         if field == 1 and wire_type == LENGTH:
-            key = bytes(item).decode(errors="replace")
+            key = _text(item)
         elif field == 2 and wire_type == LENGTH:
             value = parse_value(item)
     return key, value
 
 
 def _text(buf: memoryview) -> str:
-    return bytes(buf).decode(errors="replace")
+    """A proto3 string: valid UTF-8 or the request is refused (as the protobuf library does);
+    replacing bad bytes would make distinct insert ids or field names equal."""
+    try:
+        return bytes(buf).decode()
+    except UnicodeDecodeError:
+        raise InvalidArgument("request: a string field (field name, dtype, metadata or "
+                              "insert_id) is not valid UTF-8") from None
 
 
 def _episode(buf: memoryview) -> EpisodeView:

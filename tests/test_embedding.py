@@ -160,3 +160,14 @@ def test_huge_fields_embed_in_bounded_memory(field_shape):
         assert sum(w.nbytes for w in embedder._mlp) < 5 << 20
     assert np.linalg.norm(first) == pytest.approx(1.0, abs=1e-5)
     assert first.tobytes() == EpisodeEmbedder(field_shape, seed=0)(episode).tobytes()
+
+
+def test_a_clients_frames_cannot_make_embedding_cost_grow_per_frame():
+    """The ConvLSTM's cost is per frame: frames under 16x16 take the vectorised MLP, and only
+    an episode's last 64 frames run through it (the cell state forgets the rest anyway)."""
+    assert not EpisodeEmbedder((8, 8, 1)).is_image
+    assert EpisodeEmbedder((16, 16, 1)).is_image
+    rng = np.random.default_rng(0)
+    episode = rng.integers(0, 256, (1000, *IMAGE), dtype=np.uint8)
+    embed = EpisodeEmbedder(IMAGE)
+    assert embed(episode).tobytes() == embed(episode[-64:]).tobytes()

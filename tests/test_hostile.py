@@ -230,3 +230,96 @@ def test_insert_request_codec_carries_the_insert_id():
     assert parsed.insert_id == "abc" and len(parsed.episodes) == 1
     episodes, insert_id = wire.decode_insert_request(parsed.SerializeToString())
     assert insert_id == "abc" and len(episodes) == 1
+
+
+def test_before_a_signature_staging_has_an_absolute_bound(start_server):
+    """With no signature fixed, the relative bound would follow the client's own (huge)
+    steps; --max-staged-mb caps every stream together whatever they claim."""
+    server = start_server("--max-staged-mb", "1", capacity=1_000_000)
+    with server.client(retries=0) as client:
+        refused(lambda: client.insert([{"obs": np.zeros((10, 100_000), np.uint8)}] * 4),
+                grpc.StatusCode.RESOURCE_EXHAUSTED, "--max-staged-mb", within=10)
+        assert client.info()["num_episodes"] == 0
+    assert list((server.data_dir / "incoming").iterdir()) == []
+
+
+def test_fields_and_their_names_are_bounded_and_the_journal_holds_the_signature_once(
+        start_server):
+    server = start_server(capacity=10_000)
+    stub = stub_for(server)
+    many = episode_message({f"f{i}": np.zeros(1, np.uint8) for i in range(257)})
+    refused(lambda: raw_insert(stub, many), grpc.StatusCode.INVALID_ARGUMENT,
+            "257 fields", "256")
+    long_name = episode_message({"x" * 300: np.zeros(1, np.uint8)})
+    refused(lambda: raw_insert(stub, long_name), grpc.StatusCode.INVALID_ARGUMENT,
+            "300 bytes", "256")
+    wide = {f"{'n' * 200}{i}": np.zeros(1, np.uint8) for i in range(200)}  # ~50 KB signature
+    with server.client() as client:
+        for _ in range(10):
+            client.insert([wide])
+    journal = sum(p.stat().st_size for p in server.data_dir.glob("journal-*.log"))
+    assert journal < 3 * 50_000, journal  # today: the signature in all 10 records
+
+
+def test_error_messages_echo_at_most_a_little_of_what_the_client_sent(start_server):
+    server = start_server(capacity=1000)
+    stub = stub_for(server)
+    episode = episode_message(make_episode(5))
+    episode.fields["action"].dtype = "d" * 20_000
+    refused(lambda: raw_insert(stub, episode), grpc.StatusCode.INVALID_ARGUMENT, "dtype")
+    bad = episode_message({"y" * 100_000: np.full(5, np.nan, np.float32)})
+    with pytest.raises(grpc.RpcError) as error:
+        raw_insert(stub, bad)
+    assert error.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert len(error.value.details()) <= 4096
+
+
+def test_invalid_utf8_is_refused_not_replaced(start_server):
+    """'job-\\xff' and 'job-\\xfe' decoded with replacement were the same insert id."""
+    server = start_server(capacity=1000)
+    episode = wire.encode_episode(make_episode(5), {}, 0.0)
+    body = wire.encode_insert_request([episode])
+    channel = grpc.insecure_channel(server.address)
+    insert = channel.stream_unary(f"/{wire.SERVICE}/InsertEpisodes", request_serializer=None,
+                                  response_deserializer=replay_pb2.InsertEpisodesResponse.FromString)
+    bad_id = wire._length_prefixed(2, 5) + b"job-\xff"
+    refused(lambda: insert(iter([bad_id + body]), timeout=10), grpc.StatusCode.INVALID_ARGUMENT,
+            "UTF-8")
+    with server.client() as client:
+        assert client.info()["num_episodes"] == 0
+
+
+def test_the_call_limit_leaves_health_answering(start_server):
+    server = start_server("--min-steps", "50", "--max-concurrent-rpcs", "8", capacity=1000)
+    stub = stub_for(server)
+    request = replay_pb2.SampleSequencesRequest(batch_size=2, sequence_length=4, num_batches=1)
+    waiting = [stub.SampleSequences(request, timeout=30) for _ in range(8)]
+    time.sleep(1.0)
+    health = health_pb2_grpc.HealthStub(grpc.insecure_channel(server.address))
+    assert health.Check(health_pb2.HealthCheckRequest(), timeout=3).status == \
+        health_pb2.HealthCheckResponse.SERVING
+    refused(lambda: stub.GetInfo(replay_pb2.GetInfoRequest(), timeout=3),
+            grpc.StatusCode.RESOURCE_EXHAUSTED, "--max-concurrent-rpcs", "8")
+    for stream in waiting:
+        stream.cancel()
+
+
+def test_a_client_that_stops_reading_loses_its_stream_and_its_files(start_server):
+    server = start_server("--stall-seconds", "1", capacity=10_000)
+    with server.client() as client:
+        client.insert([{"obs": np.full((100, 4096), i, np.uint8)} for i in range(20)])
+    stub = stub_for(server)
+    stub.GetInfo(replay_pb2.GetInfoRequest())
+    fds = open_fds(server)
+    stream = stub.SampleSequences(replay_pb2.SampleSequencesRequest(
+        batch_size=64, sequence_length=64, num_batches=0))
+    next(stream)  # then never read again: gRPC's flow-control window fills
+    deadline = time.monotonic() + 10
+    while open_fds(server) > fds and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert open_fds(server) == fds
+    with pytest.raises(grpc.RpcError) as error:
+        for _ in stream:
+            pass
+    assert error.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+    assert "--stall-seconds" in error.value.details()
