@@ -322,6 +322,9 @@ def stream_latencies_ms(address: str, duration: float) -> np.ndarray:
 
 
 def percentiles(latencies_ms) -> dict:
+    """count, p50_ms and p99_ms (None when there is none)."""
+    if not len(latencies_ms):
+        return {"count": 0, "p50_ms": None, "p99_ms": None}
     return {"count": len(latencies_ms), "p50_ms": float(np.percentile(latencies_ms, 50)),
             "p99_ms": float(np.percentile(latencies_ms, 99))}
 
@@ -431,10 +434,11 @@ def _waiting_sampler(stub, log: SoakLog) -> None:
 
 
 def _usage(pid: int, elapsed: float, log: SoakLog) -> dict:
-    status = Path(f"/proc/{pid}/status").read_text()
-    rss_kb = int(next(line for line in status.splitlines() if line.startswith("VmRSS:")).split()[1])
-    return {"minute": elapsed / 60, "rss_MB": rss_kb / 1024, "fds": len(os.listdir(f"/proc/{pid}/fd")),
-            "acknowledged": len(log.acked), "batches": len(log.sample_ms), "errors": len(log.errors)}
+    status = Path(f"/proc/{pid}/status").read_text().splitlines()
+    rss_kb = int(next(line for line in status if line.startswith("VmRSS:")).split()[1])
+    return {"minute": elapsed / 60, "rss_MB": rss_kb / 1024,
+            "fds": len(os.listdir(f"/proc/{pid}/fd")), "acknowledged": len(log.acked),
+            "batches": len(log.sample_ms), "errors": len(log.errors)}
 
 
 def soak(minutes: float) -> dict:
@@ -478,15 +482,19 @@ def soak(minutes: float) -> dict:
         exit_code = server.stop()
         verify = verify_soak(log, server.data_dir)
     after_first = [u for u in usage if u["minute"] >= 1]
-    growth = (after_first[-1]["rss_MB"] / after_first[0]["rss_MB"] - 1
-              if len(after_first) >= 2 else None)
+    measured = len(after_first) >= 2
     return {
-        "minutes": minutes, "errors": len(log.errors), "error_examples": sorted(set(log.errors))[:20],
-        "exit_code": exit_code, "acknowledged": len(log.acked), "insert": percentiles(log.insert_ms),
-        "sample": percentiles(log.sample_ms), "waiting_sampler": {
-            **percentiles(log.waiting_ms or [0.0]), "limiter_timeouts": len(log.limiter_timeouts)},
+        "minutes": minutes, "errors": len(log.errors), "exit_code": exit_code,
+        "error_examples": sorted(set(log.errors))[:20], "acknowledged": len(log.acked),
+        "insert": percentiles(log.insert_ms), "sample": percentiles(log.sample_ms),
+        "waiting_sampler": {**percentiles(log.waiting_ms),
+                            "limiter_timeouts": len(log.limiter_timeouts)},
         "samples_per_insert_achieved": info.steps_sampled / max(1, info.steps_received),
-        "usage": usage, "rss_growth_after_first_minute": growth, "verify": verify,
+        "usage": usage, "verify": verify,
+        "rss_growth_after_first_minute":
+            after_first[-1]["rss_MB"] / after_first[0]["rss_MB"] - 1 if measured else None,
+        "fds_growth_after_first_minute":
+            after_first[-1]["fds"] - after_first[0]["fds"] if measured else None,
         "settings": {"writers": SOAK_WRITERS, "samplers": SOAK_SAMPLERS, "waiting_samplers": 1,
                      "T": T, "kind": "symbolic", "capacity_steps": SOAK_CAPACITY,
                      "samples_per_insert": SOAK_SAMPLES_PER_INSERT, "batch": SOAK_BATCH,
@@ -495,19 +503,20 @@ def soak(minutes: float) -> dict:
 
 
 def _soak_progress(pid: int, start: float, seconds: float, log: SoakLog, usage: list) -> None:
-    """A progress bar with rates, and a usage row each minute and at the end."""
+    """A progress bar with rates; a usage row each minute and at the end."""
     with tqdm(total=round(seconds), unit="s", desc="soak", file=sys.stderr) as bar:
         last = (0, 0)
         while (elapsed := time.monotonic() - start) < seconds:
             time.sleep(min(1.0, seconds - elapsed))
             elapsed = time.monotonic() - start
+            now = _usage(pid, elapsed, log)
             if elapsed // 60 >= len(usage) or elapsed >= seconds:
-                usage.append(_usage(pid, elapsed, log))
-            now = (len(log.acked), len(log.sample_ms))
-            bar.set_postfix_str(f"{now[0] - last[0]} ins/s, {now[1] - last[1]} batches/s, "
-                                f"{len(log.errors)} errors, {usage[-1]['rss_MB']:.0f} MB RSS")
+                usage.append(now)
+            bar.set_postfix_str(f"{now['acknowledged'] - last[0]} ins/s, "
+                                f"{now['batches'] - last[1]} batches/s, {now['errors']} errors, "
+                                f"{now['rss_MB']:.0f} MB RSS, {now['fds']} fds")
             bar.update(round(elapsed) - bar.n)
-            last = now
+            last = (now["acknowledged"], now["batches"])
 
 
 def verify_soak(log: SoakLog, data_dir: Path) -> dict:
@@ -531,8 +540,12 @@ def verify_soak(log: SoakLog, data_dir: Path) -> dict:
 
 def render_soak(report: dict) -> str:
     verify, growth = report["verify"], report["rss_growth_after_first_minute"]
-    usage = report["usage"]
-    fd_growth = usage[-1]["fds"] - next((u["fds"] for u in usage if u["minute"] >= 1), usage[-1]["fds"])
+
+    def ms(latency: dict) -> str:
+        return "n/a" if latency["count"] == 0 else \
+            f"{latency['p50_ms']:.1f} / {latency['p99_ms']:.1f}"
+
+    waiting = report["waiting_sampler"]
     checks = [
         ["errors", report["errors"], report["errors"] == 0],
         ["SIGTERM exit code", report["exit_code"], report["exit_code"] == 0],
@@ -542,23 +555,24 @@ def render_soak(report: dict) -> str:
         ["acknowledged that FIFO must keep", verify["must_keep"], None],
         ["... of them lost", verify["lost"], verify["lost"] == 0],
         ["stored but never sent", verify["phantom"], verify["phantom"] == 0],
-        ["insert p50 / p99 ms", f"{report['insert']['p50_ms']:.1f} / {report['insert']['p99_ms']:.1f}", None],
-        ["sample p50 / p99 ms (streams)", f"{report['sample']['p50_ms']:.1f} / "
-                                          f"{report['sample']['p99_ms']:.1f}", None],
-        ["waiting sampler batches / limiter timeouts", f"{report['waiting_sampler']['count']} / "
-                                                      f"{report['waiting_sampler']['limiter_timeouts']}", None],
+        ["insert p50 / p99 ms", ms(report["insert"]), None],
+        ["sample p50 / p99 ms (streams)", ms(report["sample"]), None],
+        ["waiting sampler: batches, limiter timeouts",
+         f"{waiting['count']}, {waiting['limiter_timeouts']}", None],
         ["samples per insert achieved", f"{report['samples_per_insert_achieved']:.2f}", None],
-        [f"RSS growth after minute 1 (< {RSS_TARGET:.0%})", "n/a (< 2 minutes)" if growth is None
-         else f"{growth:+.1%}", None if growth is None else growth < RSS_TARGET],
-        ["open fds growth after minute 1", fd_growth, None]]
+        [f"RSS growth after minute 1 (< {RSS_TARGET:.0%})",
+         "n/a (< 2 minutes)" if growth is None else f"{growth:+.1%}",
+         None if growth is None else growth < RSS_TARGET],
+        ["open fds growth after minute 1", "n/a (< 2 minutes)" if growth is None
+         else report["fds_growth_after_first_minute"], None]]
     verdict = {True: "PASS", False: "FAIL", None: ""}
     lines = [table(f"soak, {report['minutes']:g} min: {SOAK_WRITERS} writers, {SOAK_SAMPLERS} "
-                   f"samplers + 1 waiting, durable FIFO server", ["check", "value", ""],
+                   "samplers + 1 waiting, durable FIFO server", ["check", "value", ""],
                    [[name, value, verdict[ok]] for name, value, ok in checks]),
              table("server each minute", ["minute", "RSS MB", "open fds", "acknowledged",
                                           "batches", "errors"],
-                   [[f"{u['minute']:.1f}", u["rss_MB"], u["fds"], u["acknowledged"], u["batches"],
-                     u["errors"]] for u in usage])]
+                   [[f"{u['minute']:.1f}", u["rss_MB"], u["fds"], u["acknowledged"],
+                     u["batches"], u["errors"]] for u in report["usage"]])]
     if report["error_examples"]:
         lines.append("\nerrors (distinct, first 20):\n  " + "\n  ".join(report["error_examples"]))
     return "\n".join(lines)
