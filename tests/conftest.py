@@ -1,5 +1,6 @@
 """Real replay server processes on free ports, and episode makers."""
 
+import contextlib
 import signal
 import subprocess
 from dataclasses import dataclass, field
@@ -29,17 +30,21 @@ class ServerProcess:
         return self.proc.stderr.read() if self.proc.poll() is not None else ""
 
 
-@pytest.fixture
-def start_server(tmp_path):
-    """start_server(*flags, data_dir=None, capacity=10_000) -> a running ServerProcess."""
+@contextlib.contextmanager
+def running_servers(tmp_path, launch_process):
+    """Yields start(*flags, data_dir=None, capacity=10_000, env=None, **options) -> a running
+    ServerProcess, for launch_process(data_dir, flags, env, **options) -> (Popen, attributes to
+    set on the ServerProcess); kills what is still running at the end."""
     started = []
 
-    def start(*flags, data_dir=None, capacity=10_000, env=None):
+    def start(*flags, data_dir=None, capacity=10_000, env=None, **options):
         data_dir = Path(data_dir or tmp_path / "replay")
         flags = ["--capacity-steps", str(capacity), *flags]
-        proc = launch(data_dir, *flags, env=env)
+        proc, attributes = launch_process(data_dir, flags, env, **options)
         started.append(proc)
         server = ServerProcess(proc, wait_listening(proc), data_dir, flags)
+        for name, value in attributes.items():
+            setattr(server, name, value)
         if not any(f.startswith("--tls") for f in flags):
             with server.client() as client:
                 client.wait_ready()
@@ -50,6 +55,14 @@ def start_server(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@pytest.fixture
+def start_server(tmp_path):
+    """start_server(*flags, data_dir=None, capacity=10_000, env=None) -> a running ServerProcess."""
+    with running_servers(tmp_path, lambda data_dir, flags, env: (
+            launch(data_dir, *flags, env=env), {})) as start:
+        yield start
 
 
 def make_episode(steps: int, rng: np.random.Generator | None = None, obs_shape=(7, 7, 3),

@@ -27,8 +27,7 @@ from pathlib import Path
 
 import pytest
 
-from replay_server.process import wait_listening
-from tests.conftest import ServerProcess
+from tests.conftest import running_servers
 from tests.fault_server import parse_rules
 
 REPO_ROOT = Path(__file__).absolute().parent.parent
@@ -83,24 +82,10 @@ def launch_faulty(control: Path, data_dir: Path, *flags: str,
 def start_faulty_server(tmp_path):
     """start_faulty_server(*flags, data_dir=None, capacity=10_000, env=None, rules=()) ->
     a running ServerProcess with `.faults` (a Faults)."""
-    started = []
-
-    def start(*flags, data_dir=None, capacity=10_000, env=None, rules=()):
-        data_dir = Path(data_dir or tmp_path / "replay")
+    def launch_process(data_dir, flags, env, rules=()):
         faults = Faults(Path(tempfile.mkdtemp(prefix="faults-", dir=tmp_path)) / "control.json")
         faults.set(*rules)
-        flags = ["--capacity-steps", str(capacity), *flags]
-        proc = launch_faulty(faults.control, data_dir, *flags, env=env)
-        started.append(proc)
-        server = ServerProcess(proc, wait_listening(proc), data_dir, flags)
-        server.faults = faults
-        if not any(f.startswith("--tls") for f in flags):
-            with server.client() as client:
-                client.wait_ready()
-        return server
+        return launch_faulty(faults.control, data_dir, *flags, env=env), {"faults": faults}
 
-    yield start
-    for proc in started:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    with running_servers(tmp_path, launch_process) as start:
+        yield start
