@@ -5,7 +5,6 @@ import time
 
 import grpc
 import numpy as np
-import pytest
 
 from tests.conftest import make_episode
 from tests.faults import start_faulty_server  # noqa: F401 (a fixture)
