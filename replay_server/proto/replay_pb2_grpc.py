@@ -44,6 +44,11 @@ class ReplayServiceStub:
                 request_serializer=replay_dot_v1_dot_replay__pb2.SampleSequencesRequest.SerializeToString,
                 response_deserializer=replay_dot_v1_dot_replay__pb2.SampleSequencesResponse.FromString,
                 _registered_method=True)
+        self.SampleStream = channel.stream_stream(
+                '/replay.v1.ReplayService/SampleStream',
+                request_serializer=replay_dot_v1_dot_replay__pb2.SampleStreamRequest.SerializeToString,
+                response_deserializer=replay_dot_v1_dot_replay__pb2.SampleSequencesResponse.FromString,
+                _registered_method=True)
         self.GetInfo = channel.unary_unary(
                 '/replay.v1.ReplayService/GetInfo',
                 request_serializer=replay_dot_v1_dot_replay__pb2.GetInfoRequest.SerializeToString,
@@ -53,6 +58,21 @@ class ReplayServiceStub:
                 '/replay.v1.ReplayService/Checkpoint',
                 request_serializer=replay_dot_v1_dot_replay__pb2.CheckpointRequest.SerializeToString,
                 response_deserializer=replay_dot_v1_dot_replay__pb2.CheckpointResponse.FromString,
+                _registered_method=True)
+        self.UpdatePriorities = channel.unary_unary(
+                '/replay.v1.ReplayService/UpdatePriorities',
+                request_serializer=replay_dot_v1_dot_replay__pb2.UpdatePrioritiesRequest.SerializeToString,
+                response_deserializer=replay_dot_v1_dot_replay__pb2.UpdatePrioritiesResponse.FromString,
+                _registered_method=True)
+        self.RemoveEpisodes = channel.unary_unary(
+                '/replay.v1.ReplayService/RemoveEpisodes',
+                request_serializer=replay_dot_v1_dot_replay__pb2.RemoveEpisodesRequest.SerializeToString,
+                response_deserializer=replay_dot_v1_dot_replay__pb2.RemoveEpisodesResponse.FromString,
+                _registered_method=True)
+        self.ResetTable = channel.unary_unary(
+                '/replay.v1.ReplayService/ResetTable',
+                request_serializer=replay_dot_v1_dot_replay__pb2.ResetTableRequest.SerializeToString,
+                response_deserializer=replay_dot_v1_dot_replay__pb2.ResetTableResponse.FromString,
                 _registered_method=True)
 
 
@@ -70,6 +90,18 @@ class ReplayServiceServicer:
 
     def SampleSequences(self, request, context):
         """Streams sequence batches out (see SampleSequencesResponse for chunking).
+        The server sends as fast as HTTP/2 flow control lets it: with num_batches = 0
+        it may run far ahead of a slow reader (SampleStream bounds that).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def SampleStream(self, request_iterator, context):
+        """SampleSequences with a bounded run-ahead: the first message holds the
+        request; the server keeps at most request.prefetch_batches batches sent but
+        not acknowledged, and each later message acknowledges batches_taken more.
+        The client ends the stream by closing its side or cancelling.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -82,7 +114,31 @@ class ReplayServiceServicer:
         raise NotImplementedError('Method not implemented!')
 
     def Checkpoint(self, request, context):
-        """Writes a consistent snapshot of the buffer's state to the data dir.
+        """Writes a consistent snapshot of a table's state to its data dir.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def UpdatePriorities(self, request, context):
+        """Sets stored episodes' scores (the priorities `uncertainty` sampling draws
+        by), durably, all or nothing; ids no longer stored are skipped and counted.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def RemoveEpisodes(self, request, context):
+        """Removes stored episodes, durably, all or nothing; ids no longer stored are
+        skipped and counted.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def ResetTable(self, request, context):
+        """Removes every stored episode of a table, durably; counters, settings and
+        the signature stay, and ids keep counting up.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -101,6 +157,11 @@ def add_ReplayServiceServicer_to_server(servicer, server):
                     request_deserializer=replay_dot_v1_dot_replay__pb2.SampleSequencesRequest.FromString,
                     response_serializer=replay_dot_v1_dot_replay__pb2.SampleSequencesResponse.SerializeToString,
             ),
+            'SampleStream': grpc.stream_stream_rpc_method_handler(
+                    servicer.SampleStream,
+                    request_deserializer=replay_dot_v1_dot_replay__pb2.SampleStreamRequest.FromString,
+                    response_serializer=replay_dot_v1_dot_replay__pb2.SampleSequencesResponse.SerializeToString,
+            ),
             'GetInfo': grpc.unary_unary_rpc_method_handler(
                     servicer.GetInfo,
                     request_deserializer=replay_dot_v1_dot_replay__pb2.GetInfoRequest.FromString,
@@ -110,6 +171,21 @@ def add_ReplayServiceServicer_to_server(servicer, server):
                     servicer.Checkpoint,
                     request_deserializer=replay_dot_v1_dot_replay__pb2.CheckpointRequest.FromString,
                     response_serializer=replay_dot_v1_dot_replay__pb2.CheckpointResponse.SerializeToString,
+            ),
+            'UpdatePriorities': grpc.unary_unary_rpc_method_handler(
+                    servicer.UpdatePriorities,
+                    request_deserializer=replay_dot_v1_dot_replay__pb2.UpdatePrioritiesRequest.FromString,
+                    response_serializer=replay_dot_v1_dot_replay__pb2.UpdatePrioritiesResponse.SerializeToString,
+            ),
+            'RemoveEpisodes': grpc.unary_unary_rpc_method_handler(
+                    servicer.RemoveEpisodes,
+                    request_deserializer=replay_dot_v1_dot_replay__pb2.RemoveEpisodesRequest.FromString,
+                    response_serializer=replay_dot_v1_dot_replay__pb2.RemoveEpisodesResponse.SerializeToString,
+            ),
+            'ResetTable': grpc.unary_unary_rpc_method_handler(
+                    servicer.ResetTable,
+                    request_deserializer=replay_dot_v1_dot_replay__pb2.ResetTableRequest.FromString,
+                    response_serializer=replay_dot_v1_dot_replay__pb2.ResetTableResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -177,6 +253,33 @@ class ReplayService:
             _registered_method=True)
 
     @staticmethod
+    def SampleStream(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_stream(
+            request_iterator,
+            target,
+            '/replay.v1.ReplayService/SampleStream',
+            replay_dot_v1_dot_replay__pb2.SampleStreamRequest.SerializeToString,
+            replay_dot_v1_dot_replay__pb2.SampleSequencesResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
     def GetInfo(request,
             target,
             options=(),
@@ -220,6 +323,87 @@ class ReplayService:
             '/replay.v1.ReplayService/Checkpoint',
             replay_dot_v1_dot_replay__pb2.CheckpointRequest.SerializeToString,
             replay_dot_v1_dot_replay__pb2.CheckpointResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def UpdatePriorities(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/replay.v1.ReplayService/UpdatePriorities',
+            replay_dot_v1_dot_replay__pb2.UpdatePrioritiesRequest.SerializeToString,
+            replay_dot_v1_dot_replay__pb2.UpdatePrioritiesResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def RemoveEpisodes(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/replay.v1.ReplayService/RemoveEpisodes',
+            replay_dot_v1_dot_replay__pb2.RemoveEpisodesRequest.SerializeToString,
+            replay_dot_v1_dot_replay__pb2.RemoveEpisodesResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ResetTable(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/replay.v1.ReplayService/ResetTable',
+            replay_dot_v1_dot_replay__pb2.ResetTableRequest.SerializeToString,
+            replay_dot_v1_dot_replay__pb2.ResetTableResponse.FromString,
             options,
             channel_credentials,
             insecure,
