@@ -14,6 +14,16 @@ COMMANDS = {
     "learner": ("learner.cli:main", "train the Dreamer learner from a replay server"),
 }
 
+# Top-level modules of the `agent` extra (and what they are installed as). A plain
+# `pip install continual-dreamer` has the replay server's dependencies alone.
+AGENT_MODULES = {
+    "torch": "torch", "ray": "ray", "gymnasium": "gymnasium", "minigrid": "minigrid",
+    "minihack": "minihack", "nle": "nle", "yaml": "pyyaml", "tqdm": "tqdm",
+    "tensorboard": "tensorboard", "matplotlib": "matplotlib", "PIL": "pillow",
+    "rliable": "rliable", "pkg_resources": "setuptools<80",
+}
+AGENT_INSTALL = 'pip install "continual-dreamer[agent]"'
+
 
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
@@ -24,4 +34,16 @@ def main(argv: list[str] | None = None) -> None:
             sys.exit(f"cdreamer: unknown command {argv[0]!r}")
         sys.exit(0 if argv else 2)
     module, function = COMMANDS[argv[0]][0].split(":")
-    getattr(importlib.import_module(module), function)(argv[1:])
+    try:
+        command = getattr(importlib.import_module(module), function)
+    except ModuleNotFoundError as e:
+        missing = (e.name or "").partition(".")[0]
+        if missing not in AGENT_MODULES:
+            raise
+        package = AGENT_MODULES[missing]
+        what = repr(e.name) + (f" ({package})" if package != missing else "")
+        print(f"cdreamer {argv[0]}: module {what} is not installed; it is in the agent extra: "
+              f"{AGENT_INSTALL} (from a checkout: pip install -c constraints.txt -e \".[agent]\")",
+              file=sys.stderr)
+        sys.exit(2)
+    command(argv[1:])

@@ -45,7 +45,7 @@ initialization_commands:
 # The lock pins torch==2.13.0; PyPI's default Linux build of it is CUDA, so CPU nodes take the
 # CPU build (GPU workers override this with the default index below).
 setup_commands:
-  - pip install -q -c ~/continual-dreamer/constraints.txt --extra-index-url https://download.pytorch.org/whl/cpu -e ~/continual-dreamer
+  - pip install -q -c ~/continual-dreamer/constraints.txt --extra-index-url https://download.pytorch.org/whl/cpu -e ~/continual-dreamer'[agent]'
 
 head_node_type: head
 available_node_types:
@@ -71,4 +71,4 @@ available_node_types:
     docker:
       worker_image: rayproject/ray:2.61.0-py311-gpu
     worker_setup_commands:
-      - pip install -q -c ~/continual-dreamer/constraints.txt -e ~/continual-dreamer
+      - pip install -q -c ~/continual-dreamer/constraints.txt -e ~/continual-dreamer'[agent]'

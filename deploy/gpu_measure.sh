@@ -5,7 +5,7 @@
 #
 # No venv. constraints.txt pins torch==2.13.0, the CPU build from this project's local wheel
 # folder, and the lent machine reaches no package registry, so
-# `python3 -m venv .venv && .venv/bin/pip install -c constraints.txt -e .` cannot install there
+# `python3 -m venv .venv && .venv/bin/pip install -c constraints.txt -e ".[agent,dev]"` cannot install there
 # (and that torch could not use the GPU anyway). The machine's image ships a CUDA build of torch
 # and PyYAML in its python3, which is all the learner and its bench import, so the repo goes on
 # PYTHONPATH instead. Ray, NLE, MiniHack and Minigrid are not on that image: this times the

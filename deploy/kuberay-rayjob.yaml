@@ -11,7 +11,7 @@
 #   FROM rayproject/ray:2.61.0-py311            # keep .venv, runs/ and sweeps/ out of the context
 #   COPY --chown=ray . /home/ray/continual-dreamer
 #   RUN pip install --no-cache-dir -c /home/ray/continual-dreamer/constraints.txt \
-#         --extra-index-url https://download.pytorch.org/whl/cpu -e /home/ray/continual-dreamer
+#         --extra-index-url https://download.pytorch.org/whl/cpu -e "/home/ray/continual-dreamer[agent]"
 apiVersion: ray.io/v1
 kind: RayJob
 metadata:

@@ -14,6 +14,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import jsonschema
@@ -79,8 +80,10 @@ def test_cluster_yaml_is_valid_for_rays_launcher():
     (remote_repo,) = config["file_mounts"]
     installs = config["setup_commands"] + [c for t in types.values()
                                            for c in t.get("worker_setup_commands", [])]
-    for command in installs:
-        assert f"-c {remote_repo}/constraints.txt" in command and f"-e {remote_repo}" in command
+    for command in installs:  # the repo with the agent extra, locked
+        argv = shlex.split(command)
+        assert argv[argv.index("-c") + 1] == f"{remote_repo}/constraints.txt", command
+        assert argv[argv.index("-e") + 1] == f"{remote_repo}[agent]", command
 
 
 def test_rayjob_runs_a_sweep_with_shared_run_dirs():
@@ -234,17 +237,19 @@ def requirement_closure(names) -> set[str]:
 
 
 def image_distributions() -> set[str]:
-    """What the image installs: the package without dependencies, then named ones (pinned)."""
-    installs = pip_installs()
-    (package,) = [argv for argv in installs if "." in argv]
-    assert "--no-deps" in package  # so every dependency must be installed by name
-    (deps,) = [argv for argv in installs if "." not in argv]
-    assert deps[:3] == ["--no-cache-dir", "-c", "constraints.txt"]
+    """What the image installs: the package, pinned by the lock, with its own dependencies (the
+    server's; the agent's are an extra the image does not ask for)."""
+    (package,) = pip_installs()
+    assert "--no-deps" not in package and package[-1] == "."  # the package's own dependencies
+    assert package[package.index("-c") + 1] == "constraints.txt"
+    assert [a for a in package if not a.startswith("-")] == ["constraints.txt", "."]  # no extra
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    deps = [Requirement(line).name for line in project["dependencies"]]
     pinned = {canonicalize_name(Requirement(line).name)
               for line in (ROOT / "constraints.txt").read_text().splitlines()
               if line.strip() and not line.startswith("#")}
-    assert {canonicalize_name(n) for n in deps[3:]} <= pinned, "a dependency the lock lacks"
-    return requirement_closure(deps[3:])
+    assert {canonicalize_name(n) for n in deps} <= pinned, "a dependency the lock lacks"
+    return requirement_closure(deps)
 
 
 # Runs CODE (argv[2]) in this venv with only the image's distributions importable: any other
