@@ -47,7 +47,8 @@ class Admission:
         raise NotImplementedError
 
     def rebuild(self, index: Index) -> None:
-        """Recomputes derived structures from the stored entries (after `load_state`)."""
+        """Recomputes derived structures from the stored entries (after `load_state`, and after
+        episodes left the index other than by eviction)."""
 
     def state(self) -> dict:
         return {"rng": self.rng.bit_generator.state}
@@ -292,6 +293,7 @@ class Coverage(_LowestKeyFirst):
                     entry = self._revisable[episode_id] = index.entries[episode_id]
                     entry.key, entry.provisional = key, provisional
             self._loaded_revisions = None
+        self._revisable = {i: e for i, e in self._revisable.items() if i in index.entries}
         super().rebuild(index)
 
 

@@ -1,4 +1,4 @@
-"""The replay buffer: admission, sampling and rate limiting over a durable data dir.
+"""One table: admission, sampling and rate limiting over a durable data dir.
 
 Inserts arrive as streams (`InsertStream`, staging.py): each episode is
 validated and written to incoming/ as it arrives; `commit` then moves the
@@ -10,7 +10,9 @@ one journal record before it returns. Two locks:
                  across disk I/O, so a slow fsync does not stall samplers
 
 Sampling draws only from journaled episodes: a commit's own become visible once
-its record is synced (the episodes it evicts vanish at once).
+its record is synced (the episodes it evicts vanish at once). Priority updates,
+removals, resets and queue sampling's hand-outs are journaled the same way: under
+commit_lock, memory first, then the record, rolled back if the record fails.
 
 All-or-nothing: a commit's disk steps either happen before memory changes
 (renames: undone by deleting the files) or are undone after (a failed journal
@@ -19,31 +21,35 @@ undo itself fails the buffer stops writing (`failed`): memory and disk then
 still agree up to the last good commit, and a restart continues from there.
 """
 
+import contextlib
 import functools
 import itertools
 import json
 import logging
+import math
 import os
 import threading
 from collections import Counter, OrderedDict
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from replay_server import wire
 from replay_server.admission import ADMISSIONS
+from replay_server.batches import SampledRows, batch_specs
+from replay_server.config import TableConfig
 from replay_server.errors import (FailedPrecondition, InvalidArgument, ReplayError,
                                   ResourceExhausted, Unavailable, disk_error)
 from replay_server.index import Entry, Index
 from replay_server.rate_limiter import RateLimiter
-from replay_server.sampling import SAMPLINGS, Catalog, start_positions
+from replay_server.sampling import Catalog, start_positions
 from replay_server.staging import InsertStream, StagedEpisode, episode_layout
 from replay_server.storage import (DataDir, EpisodeLayout, Journal, JournalBroken, episode_file_ok,
-                                   fsync_dir, read_rows, remove_quietly, signature_from_json,
+                                   fsync_dir, remove_quietly, signature_from_json,
                                    signature_json, write_json_atomic)
-from replay_server.tensors import VALID_FIELD, Signature
+from replay_server.tensors import Signature
 
 log = logging.getLogger("replay_server")
 
@@ -51,83 +57,22 @@ log = logging.getLogger("replay_server")
 PERSISTENT = ("capacity_steps", "admission", "seed", "coverage_field")
 
 
+MAX_IDS_PER_REQUEST = 1 << 20  # UpdatePriorities, RemoveEpisodes
+
+
 @dataclass(frozen=True)
-class BufferConfig:
-    capacity_steps: int
-    admission: str = "fifo"
-    sampling: str = "uniform"
-    seed: int = 0
-    recent_fraction: float = 0.5
-    reward_temperature: float = 1.0
-    reward_field: str = "reward"
-    coverage_field: str = "obs"
-    samples_per_insert: float = 0.0
-    min_steps: int = 0
-    fsync: bool = True
-    allow_nonfinite: bool = False
-    snapshot_every: int = 1000  # journal records between automatic snapshots
-    # Request bounds (documented in the README's contract section).
-    max_sample_rows: int = 4096
-    max_batch_bytes: int = 1 << 30
-    max_metadata_keys: int = 32
-    max_metadata_bytes: int = 4096
-    stage_factor: float = 2.0  # a stream stages <= factor x capacity bytes + one episode
-    dedup_window: int = 10_000  # insert ids remembered for exactly-once retries
-    max_sample_files: int = 4096  # episode files open at once for batches in flight
-    max_staged_bytes: int = 4 << 30  # all open insert streams together, whatever the signature
-    signature: Signature | None = field(default=None, compare=False)
-
-    def __post_init__(self):
-        checks = {
-            "capacity_steps": self.capacity_steps > 0,
-            "admission": self.admission in ADMISSIONS,
-            "sampling": self.sampling in SAMPLINGS,
-            "recent_fraction": 0.0 <= self.recent_fraction <= 1.0,
-            "reward_temperature": self.reward_temperature > 0,
-            "samples_per_insert": self.samples_per_insert >= 0,
-            "min_steps": 0 <= self.min_steps <= self.capacity_steps,
-            "snapshot_every": self.snapshot_every > 0,
-            "max_sample_rows": self.max_sample_rows > 0,
-            "max_batch_bytes": self.max_batch_bytes > 0,
-            "max_metadata_keys": self.max_metadata_keys >= 0,
-            "max_metadata_bytes": self.max_metadata_bytes >= 0,
-            "stage_factor": self.stage_factor > 0,
-            "dedup_window": self.dedup_window >= 0,
-            "max_sample_files": self.max_sample_files > 0,
-            "max_staged_bytes": self.max_staged_bytes > 0,
-        }
-        for name, ok in checks.items():
-            if not ok:
-                raise ValueError(f"{name}: invalid value {getattr(self, name)!r}"
-                                 + _CHOICES.get(name, ""))
-        if self.signature is not None:
-            if VALID_FIELD in self.signature:
-                raise ValueError(f"field: the name {VALID_FIELD!r} is reserved for the padding "
-                                 "mask of sampled batches")
-            for name, option in self.fields_read().items():
-                if name not in self.signature:
-                    raise ValueError(f"{option}: field {name!r} is not in the signature "
-                                     f"{sorted(self.signature)}")
-
-    def fields_read(self) -> dict[str, str]:
-        """{field: the option naming it} for the fields admission and sampling read."""
-        return {**({self.coverage_field: "coverage_field"} if self.admission == "coverage" else {}),
-                **({self.reward_field: "reward_field"} if self.sampling == "reward" else {})}
-
-    def selector(self):
-        options = {"recent": {"fraction": self.recent_fraction},
-                   "reward": {"temperature": self.reward_temperature}}
-        return SAMPLINGS[self.sampling](**options.get(self.sampling, {}))
-
-
-_CHOICES = {"admission": f"; choose from {sorted(ADMISSIONS)}",
-            "sampling": f"; choose from {sorted(SAMPLINGS)}",
-            "min_steps": "; must be between 0 and capacity_steps"}
+class Committed:
+    """What an insert stream's commit did (see InsertEpisodesResponse)."""
+    received: int
+    admitted: int
+    duplicate: bool
+    ids: range
 
 
 class ReplayBuffer:
-    def __init__(self, config: BufferConfig, data_dir: str | Path):
+    def __init__(self, config: TableConfig, data_dir: str | Path, name: str = ""):
         self.config = config
+        self.name = name
         self.dir = DataDir(data_dir)
         self._check_persistent_config()
         self.lock = threading.Lock()
@@ -140,14 +85,15 @@ class ReplayBuffer:
         self.signature: Signature | None = config.signature
         self.counters = Counter(next_id=0, episodes_received=0, steps_received=0,
                                 steps_sampled=0, batches_sampled=0)
-        self.inserts: OrderedDict[str, tuple[int, int]] = OrderedDict()  # insert_id -> counts
+        # insert_id -> (received, admitted, first id or -1 when journaled without it)
+        self.inserts: OrderedDict[str, tuple[int, int, int]] = OrderedDict()
         self.closing = False
         self.failed: str | None = None  # why writing stopped, once it has
         self.on_change: list[Callable[[], None]] = []  # after commits (wakes waiting samplers)
         self.on_failed: list[Callable[[str], None]] = []
         self.staged_bytes = 0  # over every open stream, under self.lock
         self.open_files = 0  # held by batches in flight, under self.lock
-        self._draw_cache: tuple[tuple, Catalog, Callable] | None = None
+        self._draw_cache: dict[int, tuple[tuple, Catalog, Callable]] = {}  # by window rule
         self._journal_seq = self._restore()
         self._durable_id = self.counters["next_id"]  # sampling sees ids below: journaled ones
         self.journal = Journal(self.dir.journal_path(self._journal_seq))
@@ -190,19 +136,25 @@ class ReplayBuffer:
             self.signature = restored
         for data in record.get("entries", []):
             self.index.add(Entry.from_json(data))
-        for episode_id in record.get("evicted", []):
+        for episode_id in record.get("evicted", []) + record.get("removed", []):
             if episode_id in self.index.entries:
                 self.index.remove(episode_id)
             else:  # never written by this version; tolerated so an old dir still opens
-                log.warning("journal: evicted episode %d was not stored; ignored", episode_id)
-        for key, value in record["counters"].items():
+                log.warning("journal: removed episode %d was not stored; ignored", episode_id)
+        if record.get("reset"):
+            for episode_id in list(self.index.entries):
+                self.index.remove(episode_id)
+        for episode_id, score in record.get("scores", []):
+            self.index.set_score(episode_id, score)
+        for key, value in record.get("counters", {}).items():
             self.counters[key] = value
-        self.admission.load_state(record["admission"])
-        for insert_id, received, admitted in record.get("inserts", []):
-            self._remember(insert_id, received, admitted)
+        if "admission" in record:
+            self.admission.load_state(record["admission"])
+        for insert_id, received, admitted, *first_id in record.get("inserts", []):
+            self._remember(insert_id, received, admitted, *first_id)
 
-    def _remember(self, insert_id: str, received: int, admitted: int) -> None:
-        self.inserts[insert_id] = (received, admitted)
+    def _remember(self, insert_id: str, received: int, admitted: int, first_id: int = -1) -> None:
+        self.inserts[insert_id] = (received, admitted, first_id)
         while len(self.inserts) > self.config.dedup_window:
             self.inserts.popitem(last=False)
 
@@ -241,26 +193,33 @@ class ReplayBuffer:
         with self.lock:
             self.staged_bytes -= nbytes
 
-    def duplicate_of(self, insert_id: str) -> tuple[int, int] | None:
+    def duplicate_of(self, insert_id: str) -> Committed | None:
+        """The first commit of this insert_id, while it is within the dedup window."""
         with self.lock:
-            return self.inserts.get(insert_id)
+            counts = self.inserts.get(insert_id)
+        if counts is None:
+            return None
+        received, admitted, first_id = counts
+        ids = range(first_id, first_id + received) if first_id >= 0 else range(0)
+        return Committed(received, admitted, True, ids)
 
-    def commit(self, stream: InsertStream) -> tuple[int, int, bool]:
-        """(episodes received, of them still stored, whether the stream's insert_id was
-        committed before: then nothing is stored and the counts are the first commit's).
-        Durable when it returns; every failure leaves memory and disk as they were."""
+    def commit(self, stream: InsertStream) -> Committed:
+        """Stores the stream's episodes; a stream whose insert_id was committed before stores
+        nothing and gets the first commit's counts. Durable when it returns; every failure
+        leaves memory and disk as they were."""
+        if not stream.staged:
+            return Committed(0, 0, False, range(0))
         with self.commit_lock:
             self._check_not_failed()  # a stream under way when shutdown began still commits
-            if stream.insert_id and (counts := self.duplicate_of(stream.insert_id)):
-                return *counts, True
+            if stream.insert_id and (first := self.duplicate_of(stream.insert_id)):
+                return first
             if self.signature is not None and stream.signature != self.signature:
                 raise InvalidArgument("fields: another stream fixed a different signature first: "
                                       f"{signature_json(self.signature)}")
             first_id = self.counters["next_id"]
             paths = self._move_in(stream.staged, first_id)
             with self.lock:
-                undo = (self.index.undo_point(), self.admission.undo_point(self.index),
-                        Counter(self.counters), self.signature)
+                undo = self._undo_point()
                 evicted = self._offer(stream.staged, first_id)
                 kept = [e.entry for e in stream.staged if e.entry.id in self.index.entries]
                 self.signature = stream.signature
@@ -268,24 +227,38 @@ class ReplayBuffer:
                           "evicted": [i for i in evicted if i < first_id],
                           "counters": dict(self.counters), "admission": self.admission.state()}
                 if stream.insert_id:
-                    record["inserts"] = [[stream.insert_id, len(stream.staged), len(kept)]]
+                    record["inserts"] = [[stream.insert_id, len(stream.staged), len(kept),
+                                          first_id]]
                 if undo[3] is None:  # the first commit fixes it; snapshots carry it on
                     record["signature"] = signature_json(stream.signature)
             self._append_or_roll_back(record, undo, paths)
             with self.lock:
                 self._durable_id = self.counters["next_id"]
                 if stream.insert_id:
-                    self._remember(stream.insert_id, len(stream.staged), len(kept))
-            for episode_id in evicted:  # journaled as gone: a file left over is deleted on start
-                remove_quietly(self.dir.episode_path(episode_id))
-            snapshot_due = self.journal.num_records >= self.config.snapshot_every
+                    self._remember(stream.insert_id, len(stream.staged), len(kept), first_id)
+            self._delete(evicted)
         self._changed()
-        if snapshot_due:
-            try:
-                self.checkpoint()
-            except (ReplayError, OSError) as e:  # the commit is durable; the journal goes on
-                log.error("automatic snapshot failed (%s); the journal keeps growing", e)
-        return len(stream.staged), len(kept), False
+        self._snapshot_if_due()
+        return Committed(len(stream.staged), len(kept), False,
+                         range(first_id, first_id + len(stream.staged)))
+
+    def _delete(self, episode_ids) -> None:
+        """Removes the files of episodes journaled as gone (one left over is deleted on start)."""
+        for episode_id in episode_ids:
+            remove_quietly(self.dir.episode_path(episode_id))
+
+    def _snapshot_if_due(self) -> None:
+        if self.journal.num_records < self.config.snapshot_every:
+            return
+        try:
+            self.checkpoint()
+        except (ReplayError, OSError) as e:  # the change is durable; the journal goes on
+            log.error("automatic snapshot failed (%s); the journal keeps growing", e)
+
+    def _undo_point(self) -> tuple:
+        """What `_append_or_roll_back` restores; taken under self.lock before a change."""
+        return (self.index.undo_point(), self.admission.undo_point(self.index),
+                Counter(self.counters), self.signature)
 
     def _move_in(self, staged: list[StagedEpisode], first_id: int) -> list[Path]:
         """Renames the staged files to their ids' names in episodes/ (unreferenced until the
@@ -312,7 +285,7 @@ class ReplayBuffer:
             evicted += self.admission.offer(item.entry, self.index)
         return evicted
 
-    def _append_or_roll_back(self, record: dict, undo: tuple, paths: list[Path]) -> None:
+    def _append_or_roll_back(self, record: dict, undo: tuple, paths: Sequence[Path] = ()) -> None:
         try:
             self.journal.append(record, fsync=self.config.fsync)
             return
@@ -343,6 +316,79 @@ class ReplayBuffer:
         for callback in self.on_change:
             callback()
 
+    # ----- priorities, removal, reset
+
+    def update_priorities(self, ids: Sequence[int], scores: Sequence[float]) -> tuple[int, int]:
+        """Sets the scores of the stored episodes among `ids`, all or nothing, durably;
+        returns (updated, missing)."""
+        self._check_ids(ids)
+        if len(scores) != len(ids):
+            raise InvalidArgument(f"scores: {len(scores)} scores for {len(ids)} episode_ids; "
+                                  "give one per id")
+        for i, score in enumerate(scores):
+            if not (math.isfinite(score) and score >= 0):
+                raise InvalidArgument(f"scores[{i}]: must be finite and >= 0, got {score}")
+
+        def change():
+            present = [[i, s] for i, s in zip(ids, scores) if i in self.index.entries]
+            for episode_id, score in present:
+                self.index.set_score(episode_id, score)
+            return {"scores": present}, len(present), []
+
+        updated = self._journaled(change)
+        return updated, len(ids) - updated
+
+    def remove_episodes(self, ids: Sequence[int]) -> tuple[int, int]:
+        """Removes the stored episodes among `ids`, durably; returns (removed, missing)."""
+        self._check_ids(ids)
+
+        def change():
+            present = self._forget([i for i in ids if i in self.index.entries])
+            return {"removed": present}, len(present), present
+
+        removed = self._journaled(change)
+        return removed, len(ids) - removed
+
+    def reset(self) -> int:
+        """Removes every stored episode, durably; returns how many."""
+        def change():
+            removed = self._forget(list(self.index.entries))
+            return {"reset": bool(removed)}, len(removed), removed
+
+        return self._journaled(change)
+
+    def _check_ids(self, ids: Sequence[int]) -> None:
+        if len(ids) > MAX_IDS_PER_REQUEST:
+            raise InvalidArgument(f"episode_ids: {len(ids)} ids, at most {MAX_IDS_PER_REQUEST} "
+                                  "per request")
+        if len(set(ids)) != len(ids):
+            first = next(i for i, n in Counter(ids).items() if n > 1)
+            raise InvalidArgument(f"episode_ids: {first} appears more than once")
+
+    def _forget(self, ids: list[int]) -> list[int]:
+        """Drops stored episodes from the index and the admission rule (under self.lock)."""
+        for episode_id in ids:
+            self.index.remove(episode_id)
+        if ids:
+            self.admission.rebuild(self.index)
+        return ids
+
+    def _journaled(self, change: Callable[[], tuple[dict, int, list[int]]]) -> int:
+        """Runs `change` in memory (it returns its journal record, a count, and the ids of
+        the episodes it removed), journals the record unless it is empty, then deletes the
+        removed episodes' files; on failure memory is rolled back."""
+        with self.commit_lock:
+            self._check_writable()
+            with self.lock:
+                undo = self._undo_point()
+                record, result, removed = change()
+            if any(record.values()):
+                self._append_or_roll_back(record, undo)
+            self._delete(removed)
+        self._changed()
+        self._snapshot_if_due()
+        return result
+
     # ----- sample
 
     def check_sample_request(self, batch_size: int, length: int) -> None:
@@ -364,33 +410,58 @@ class ReplayBuffer:
                                            self.counters["steps_sampled"])
 
     def sample(self, batch_size: int, length: int, rng: np.random.Generator,
-               message_bytes: int) -> "SampledRows | None":
+               message_bytes: int, inside: bool = False) -> SampledRows | None:
         """Chooses one batch's sequences (read them with the returned `SampledRows`, then close
-        it), or None while the rate limiter holds sampling back or every stored episode is
-        one of a commit still being journaled."""
+        it), or None while the rate limiter holds sampling back, every stored episode is one
+        of a commit still being journaled, or a queue holds fewer than `batch_size`.
+        `inside`: starts uniform over the windows that fit (sampling.start_positions)."""
         self.check_sample_request(batch_size, length)
-        with self.lock:
-            if self.closing:
-                raise Unavailable("the server is shutting down")
-            if not self.limiter.enabled and not self.index.entries:
-                raise FailedPrecondition("the buffer is empty; insert episodes before sampling")
-            if self.signature is not None:
-                self._check_fits(batch_size, length, message_bytes)
-            if self._blocked_reason():
-                return None
-            catalog, draw = self._draw()
-            if not len(catalog.ids):  # only episodes of a commit still being journaled: wait
-                return None
-            positions = draw(rng, batch_size)
-            ids, steps = catalog.ids[positions], catalog.steps[positions]
-            files, rows_file = np.unique(ids, return_inverse=True)
-            fds = self._open_episodes(files)
-            self.counters.update(steps_sampled=batch_size * length, batches_sampled=1)
-        starts = start_positions(rng, steps, length)
+        consumes = self.selector.consumes
+        inside = inside and not consumes
+        # A queue's hand-outs are journaled, in turn with commits.
+        with self.commit_lock if consumes else contextlib.nullcontext():
+            with self.lock:
+                if self.closing:
+                    raise Unavailable("the server is shutting down")
+                if consumes:
+                    self._check_not_failed()
+                elif not self.limiter.enabled and not self.index.entries:
+                    raise FailedPrecondition("the buffer is empty; insert episodes before sampling")
+                if self.signature is not None:
+                    self._check_fits(batch_size, length, message_bytes)
+                if self._blocked_reason():
+                    return None
+                catalog, draw = self._draw(length if inside else 0)
+                if len(catalog.ids) < (batch_size if consumes else 1):
+                    if inside and not self.limiter.enabled and len(self._draw(0)[0].ids):
+                        raise FailedPrecondition(
+                            f"sequence_length: no stored episode has {length} steps, so no "
+                            "window fits inside one (WINDOWS_INSIDE)")
+                    return None
+                positions = draw(rng, batch_size)
+                ids, steps = catalog.ids[positions], catalog.steps[positions]
+                files, rows_file = np.unique(ids, return_inverse=True)
+                fds = self._open_episodes(files)
+                undo = self._undo_point() if consumes else None
+                self.counters.update(steps_sampled=batch_size * length, batches_sampled=1)
+                if consumes:
+                    self._forget(ids.tolist())
+            if consumes:
+                self._hand_out(ids.tolist(), undo, fds)
+        starts = np.zeros_like(steps) if consumes else start_positions(rng, steps, length, inside)
         layouts = [self._layout(int(n)) for n in steps]
-        return SampledRows(self.signature, length, [fds[i] for i in rows_file], layouts,
-                           starts.tolist(), steps.tolist(),
+        return SampledRows(self.signature, length, ids.tolist(), [fds[i] for i in rows_file],
+                           layouts, starts.tolist(), steps.tolist(),
                            functools.partial(self._close_episodes, fds))
+
+    def _hand_out(self, ids: list[int], undo: tuple, fds: list[int]) -> None:
+        """Journals that a queue handed these episodes out (under commit_lock)."""
+        try:
+            self._append_or_roll_back({"removed": ids}, undo)
+        except ReplayError:
+            self._close_episodes(fds)
+            raise
+        self._delete(ids)
 
     def _open_episodes(self, ids: np.ndarray) -> list[int]:
         """Opened under the lock: an eviction may unlink a file later, an open fd still reads."""
@@ -419,28 +490,39 @@ class ReplayBuffer:
         specs = batch_specs(self.signature, length)
         if wire.max_rows_per_message(specs, message_bytes) == 0:
             size = wire.sample_message_bytes(specs, 1)
-            raise ResourceExhausted(f"sequence_length: one sequence of {length} steps needs a "
-                                    f"{size}-byte message, over the {message_bytes}-byte limit")
+            raise ResourceExhausted(
+                f"max_message_bytes: one sequence of {length} steps needs a {size}-byte message, "
+                f"over the {message_bytes}-byte limit (the request's max_message_bytes, 1 MiB "
+                "when 0, at most the server's --max-message-mb)")
         total = batch_size * self.sequence_bytes(length)
         if total > self.config.max_batch_bytes:
             raise ResourceExhausted(f"batch_size: {batch_size} sequences of {length} steps are "
                                     f"{total} bytes, over {self.config.max_batch_bytes} "
                                     "(--max-batch-mb)")
 
-    def _draw(self) -> tuple[Catalog, Callable]:
+    def _draw(self, inside_length: int) -> tuple[Catalog, Callable]:
         """The catalog of durable episodes (a commit's own appear once journaled; the ids are
-        ascending, so they are a prefix of the index) and its draw function, cached."""
+        ascending, so they are a prefix of the index) and its draw function, cached per window
+        rule: 0 overlapping windows, L > 0 the windows of L steps that fit (episodes of at
+        least L steps only)."""
         version = (self.index.version, self._durable_id)
-        if self._draw_cache is None or self._draw_cache[0] != version:
-            entries = list(itertools.takewhile(lambda e: e.id < self._durable_id,
-                                               self.index.entries.values()))
+        cached = self._draw_cache.get(inside_length)
+        if cached is None or cached[0] != version:
+            entries = [e for e in itertools.takewhile(lambda e: e.id < self._durable_id,
+                                                      self.index.entries.values())
+                       if e.steps >= inside_length]
+            steps = np.fromiter((e.steps for e in entries), np.int64, len(entries))
             catalog = Catalog(
                 ids=np.fromiter((e.id for e in entries), np.int64, len(entries)),
-                steps=np.fromiter((e.steps for e in entries), np.int64, len(entries)),
+                steps=steps,
                 ret=np.fromiter((e.ret for e in entries), np.float64, len(entries)),
-                score=np.fromiter((e.score for e in entries), np.float64, len(entries)))
-            self._draw_cache = (version, catalog, self.selector.prepare(catalog))
-        return self._draw_cache[1:]
+                score=np.fromiter((e.score for e in entries), np.float64, len(entries)),
+                windows=steps - inside_length + 1 if inside_length else steps)
+            if len(self._draw_cache) >= 8:  # requests with many lengths: keep the newest
+                self._draw_cache.pop(next(iter(self._draw_cache)))
+            cached = self._draw_cache[inside_length] = (version, catalog,
+                                                        self.selector.prepare(catalog))
+        return cached[1:]
 
     def sequence_bytes(self, length: int) -> int:
         """Bytes of one sampled sequence of `length` steps (0 before the signature is known)."""
@@ -492,7 +574,8 @@ class ReplayBuffer:
                 "max_stream_bytes": int(self.config.stage_factor * capacity),
                 "max_staged_bytes": min(int(2 * self.config.stage_factor * capacity),
                                         self.config.max_staged_bytes),
-                "dedup_window": self.config.dedup_window}
+                "dedup_window": self.config.dedup_window,
+                "max_ids_per_request": MAX_IDS_PER_REQUEST}
 
     def checkpoint(self) -> Path:
         """Starts a new journal and writes snapshot.json naming it. Sampling waits only while
@@ -542,51 +625,3 @@ class ReplayBuffer:
             self.checkpoint()
         finally:
             self.journal.close()
-
-
-def batch_specs(signature: Signature, length: int) -> dict[str, tuple[str, tuple[int, ...]]]:
-    """Each sampled field's dtype and [L, ...] shape, `valid` included."""
-    specs = {n: (s.dtype, (length, *s.shape)) for n, s in signature.items()}
-    return {**specs, VALID_FIELD: ("bool", (length,))}
-
-
-@dataclass
-class SampledRows:
-    """The sequences of one batch, read on demand straight into the caller's memory."""
-
-    signature: Signature
-    length: int
-    fds: list[int]  # per row (rows of one episode share an fd)
-    layouts: list[EpisodeLayout]
-    starts: list[int]
-    steps: list[int]
-    release: Callable[[], None]
-
-    def specs(self) -> dict[str, tuple[str, tuple[int, ...]]]:
-        return batch_specs(self.signature, self.length)
-
-    def read(self, first: int, out: dict[str, np.ndarray]) -> None:
-        """Fills out[name][i] ([L, ...]) with row first + i; zero padding past an episode's end."""
-        valid = out[VALID_FIELD]
-        for i in range(len(valid)):
-            row = first + i
-            n = min(self.length, self.steps[row])
-            read_rows(self.fds[row], self.layouts[row], self.starts[row],
-                      {name: out[name][i, :n] for name in self.signature})
-            if n < self.length:
-                for name in self.signature:
-                    out[name][i, n:] = 0
-            valid[i, :n] = True
-            valid[i, n:] = False
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        """The whole batch as new arrays [B, L, ...]."""
-        out = {n: np.empty((len(self.fds), *shape), dtype) for n, (dtype, shape) in self.specs().items()}
-        self.read(0, out)
-        return out
-
-    def close(self) -> None:
-        """Closes the batch's files (idempotent)."""
-        if self.fds:
-            self.fds = []
-            self.release()

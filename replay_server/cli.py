@@ -13,10 +13,12 @@ import time
 from pathlib import Path
 
 from replay_server.admission import ADMISSIONS
-from replay_server.buffer import BufferConfig, ReplayBuffer
+from replay_server.buffer import ReplayBuffer
+from replay_server.config import (MAX_TABLES, load_tables_file, parse_table_flag, table_config,
+                                  table_dir)
 from replay_server.errors import ReplayError
 from replay_server.sampling import SAMPLINGS
-from replay_server.service import ReplayServer, ServerOptions
+from replay_server.service import ReplayServer, ServerOptions, close_tables
 from replay_server.tensors import parse_field_spec
 
 log = logging.getLogger("replay_server")
@@ -24,10 +26,14 @@ TOKEN_ENV = "REPLAY_AUTH_TOKEN"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="replay-server", description="The continual-dreamer replay "
-                                "service: admission, sampling and rate limiting over gRPC.")
+    p = OneLineErrorParser(
+        prog="replay-server", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        description="The continual-dreamer replay service: admission, sampling and rate "
+        "limiting over gRPC, for one or more named tables.")
     p.add_argument("--data-dir", required=True, type=Path, help="where episodes and state live")
-    p.add_argument("--capacity-steps", required=True, type=int, help="capacity in steps")
+    p.add_argument("--capacity-steps", required=True, type=int,
+                   help="the default table's capacity, in rows (an episode of n transitions "
+                   "is n + 1 rows)")
     p.add_argument("--admission", default="fifo", choices=sorted(ADMISSIONS))
     p.add_argument("--sampling", default="uniform", choices=sorted(SAMPLINGS))
     p.add_argument("--host", default="127.0.0.1")
@@ -48,8 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-nonfinite", action="store_true", help="accept NaN/inf in floats")
     p.add_argument("--snapshot-every", type=int, default=1000,
                    help="inserts between automatic snapshots")
-    p.add_argument("--auth-token", default=os.environ.get(TOKEN_ENV),
-                   help=f"require 'authorization: Bearer TOKEN' (default: ${TOKEN_ENV})")
+    p.add_argument("--auth-token", help="require 'authorization: Bearer TOKEN' (None: the "
+                   f"value of ${TOKEN_ENV}, if set); without TLS it travels in plaintext")
     p.add_argument("--auth-token-file", type=Path,
                    help="read the token from this file (keeps it out of the command line)")
     p.add_argument("--tls-cert", type=Path, help="PEM certificate chain (with --tls-key)")
@@ -77,6 +83,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="all open insert streams together stage at most this, in MiB")
     p.add_argument("--dedup-window", type=int, default=10_000,
                    help="insert ids remembered for exactly-once retries")
+    p.add_argument("--table", action="append", default=[], metavar="NAME:KEY=VALUE,...",
+                   help="another table, with the top-level settings but for those given, e.g. "
+                   "impala:capacity_steps=20000,sampling=queue (repeat per table)")
+    p.add_argument("--tables-file", type=Path,
+                   help="more tables from a TOML file of [tables.NAME] sections")
     p.add_argument("--grace", type=float, default=10.0, help="seconds to drain on SIGTERM")
     p.add_argument("--stop-with-parent", action="store_true",
                    help="stop (draining as on SIGTERM) when the process that started it exits")
@@ -84,6 +95,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-level", default="INFO", type=str.upper,
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
+
+
+class OneLineErrorParser(argparse.ArgumentParser):
+    """A bad flag prints one line naming it (not the usage first) and exits 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
 def _flag(message: str) -> str:
@@ -109,37 +127,30 @@ def main(argv: list[str] | None = None) -> None:
                         ("--status-interval", args.status_interval > 0)):
         if not value:
             parser.error(f"{flag}: invalid value")
+    tables = {}
     try:
         token = _auth_token(args)
-        signature = dict(parse_field_spec(s) for s in args.field) or None
         tls = [path.read_bytes() for path in (args.tls_cert, args.tls_key)] if args.tls_cert else [None, None]
-        config = BufferConfig(
-            capacity_steps=args.capacity_steps, admission=args.admission, sampling=args.sampling,
-            seed=args.seed, recent_fraction=args.recent_fraction,
-            reward_temperature=args.reward_temperature, reward_field=args.reward_field,
-            coverage_field=args.coverage_field, samples_per_insert=args.samples_per_insert,
-            min_steps=args.min_steps, fsync=args.fsync, allow_nonfinite=args.allow_nonfinite,
-            snapshot_every=args.snapshot_every, max_sample_rows=args.max_sample_rows,
-            max_batch_bytes=int(args.max_batch_mb * 2**20),
-            max_metadata_keys=args.max_metadata_keys, max_metadata_bytes=args.max_metadata_bytes,
-            stage_factor=args.stage_factor, dedup_window=args.dedup_window,
-            max_sample_files=args.max_sample_files,
-            max_staged_bytes=int(args.max_staged_mb * 2**20), signature=signature)
-        _raise_open_files_limit(args.max_sample_files)
-        buffer = ReplayBuffer(config, args.data_dir)
-        server = ReplayServer(buffer, ServerOptions(
+        configs = _table_configs(args)
+        _raise_open_files_limit(sum(c.max_sample_files for c in configs.values()))
+        for name, config in configs.items():
+            tables[name] = ReplayBuffer(config, table_dir(args.data_dir, name), name)
+        server = ReplayServer(tables, ServerOptions(
             host=args.host, port=args.port, max_message_bytes=int(args.max_message_mb * 2**20),
             workers=args.workers, max_concurrent_rpcs=args.max_concurrent_rpcs,
             stall_seconds=args.stall_seconds, auth_token=token,
             tls_cert=tls[0], tls_key=tls[1], seed=args.seed))
     except (ValueError, OSError) as e:
+        _close_quietly(tables)
         parser.error(_flag(str(e)))
     if args.stop_with_parent:
         threading.Thread(target=_watch_parent, args=(os.getppid(), stop), daemon=True).start()
     print(f"replay server listening on {args.host}:{server.port}", flush=True)
-    log.info("admission %s, sampling %s, capacity %d steps, data dir %s", args.admission,
-             args.sampling, args.capacity_steps, args.data_dir)
-    _report_until(stop, buffer, args.status_interval)
+    for name, table in tables.items():
+        log.info("table %r: admission %s, sampling %s, capacity %d steps, data dir %s", name,
+                 table.config.admission, table.config.sampling, table.config.capacity_steps,
+                 table.dir.root)
+    _report_until(stop, tables, args.status_interval)
     log.info("shutting down: draining for up to %.0f s", args.grace)
     try:
         server.stop(args.grace)
@@ -148,6 +159,42 @@ def main(argv: list[str] | None = None) -> None:
                   "episode and the next start replays it", e)
         sys.exit(1)
     log.info("stopped cleanly")
+
+
+def _table_configs(args) -> dict:
+    """The default table from the top-level flags, then those of --table and --tables-file."""
+    base = dict(
+        capacity_steps=args.capacity_steps, admission=args.admission, sampling=args.sampling,
+        seed=args.seed, recent_fraction=args.recent_fraction,
+        reward_temperature=args.reward_temperature, reward_field=args.reward_field,
+        coverage_field=args.coverage_field, samples_per_insert=args.samples_per_insert,
+        min_steps=args.min_steps, fsync=args.fsync, allow_nonfinite=args.allow_nonfinite,
+        snapshot_every=args.snapshot_every, max_sample_rows=args.max_sample_rows,
+        max_batch_bytes=int(args.max_batch_mb * 2**20),
+        max_metadata_keys=args.max_metadata_keys, max_metadata_bytes=args.max_metadata_bytes,
+        stage_factor=args.stage_factor, dedup_window=args.dedup_window,
+        max_sample_files=args.max_sample_files,
+        max_staged_bytes=int(args.max_staged_mb * 2**20),
+        signature=dict(parse_field_spec(s) for s in args.field) or None)
+    named = [parse_table_flag(text) for text in args.table]
+    if args.tables_file:
+        named += list(load_tables_file(args.tables_file).items())
+    configs = {"": table_config(base, {}, "")}
+    for name, settings in named:
+        if name in configs:
+            raise ValueError(f"table: {name!r} is given twice (--table, --tables-file)")
+        configs[name] = table_config(base, settings, name)
+    if len(configs) > MAX_TABLES:
+        raise ValueError(f"table: {len(configs)} tables, at most {MAX_TABLES}")
+    return configs
+
+
+def _close_quietly(tables: dict) -> None:
+    """Closes the tables opened before a start-up failure."""
+    try:
+        close_tables(tables)
+    except ReplayError as e:
+        log.error("closing the tables opened so far: %s", e)
 
 
 def _limit_malloc_arenas(arenas: int = 2) -> None:
@@ -164,12 +211,13 @@ def _limit_malloc_arenas(arenas: int = 2) -> None:
 def _auth_token(args) -> str | None:
     """The token from --auth-token-file or --auth-token/$REPLAY_AUTH_TOKEN; an empty one is
     refused (it would silently turn authentication off)."""
-    if args.auth_token_file and args.auth_token is not None:
+    given = args.auth_token if args.auth_token is not None else os.environ.get(TOKEN_ENV)
+    if args.auth_token_file and given is not None:
         raise ValueError(f"auth_token_file: give either it or --auth-token/${TOKEN_ENV}, not both")
     if args.auth_token_file:
         token, source = args.auth_token_file.read_text().strip(), "auth_token_file"
     else:
-        token, source = args.auth_token, "auth_token"
+        token, source = given, "auth_token"
     if token is not None and not token.strip():
         raise ValueError(f"{source}: the token is empty (unset {TOKEN_ENV} to run without "
                          "authentication)")
@@ -219,16 +267,20 @@ def _watch_parent(parent: int, stop: StopSignal) -> None:
             stop.set()
 
 
-def _report_until(stop: StopSignal, buffer: ReplayBuffer, interval: float) -> None:
-    """Logs a status line every `interval` seconds until `stop` is set."""
-    last, then = buffer.info(), time.monotonic()
+def _report_until(stop: StopSignal, tables: dict[str, ReplayBuffer], interval: float) -> None:
+    """Logs a status line per table every `interval` seconds until `stop` is set."""
+    last, then = {n: t.info() for n, t in tables.items()}, time.monotonic()
     while not stop.wait(interval):
-        info, now = buffer.info(), time.monotonic()
+        now = time.monotonic()
         dt = now - then
-        rate = {k: (info[k] - last[k]) / dt for k in
-                ("episodes_received", "steps_received", "batches_sampled", "steps_sampled")}
-        log.info("status: %d episodes, %d/%d steps; insert %.1f episodes/s (%.0f steps/s); "
-                 "sample %.1f batches/s (%.0f steps/s)", info["num_episodes"], info["num_steps"],
-                 info["capacity_steps"], rate["episodes_received"], rate["steps_received"],
-                 rate["batches_sampled"], rate["steps_sampled"])
-        last, then = info, now
+        for name, table in tables.items():
+            info = table.info()
+            rate = {k: (info[k] - last[name][k]) / dt for k in
+                    ("episodes_received", "steps_received", "batches_sampled", "steps_sampled")}
+            log.info("status%s: %d episodes, %d/%d steps; insert %.1f episodes/s (%.0f steps/s); "
+                     "sample %.1f batches/s (%.0f steps/s)", f" (table {name})" if name else "",
+                     info["num_episodes"],
+                     info["num_steps"], info["capacity_steps"], rate["episodes_received"],
+                     rate["steps_received"], rate["batches_sampled"], rate["steps_sampled"])
+            last[name] = info
+        then = now

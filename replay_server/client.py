@@ -3,7 +3,11 @@
     client = ReplayClient("127.0.0.1:50051")
     client.insert([{"obs": obs, "action": action, "reward": reward, ...}], metadata={"task": "a"})
     for batch in client.sample(batch_size=16, sequence_length=64):  # prefetched in background
-        ...  # dict of numpy arrays [B, L, ...], plus "valid" [B, L]
+        ...  # numpy arrays [B, L, ...], "valid" [B, L], "episode_id" and "episode_start" [B]
+    with client.writer() as writer:  # inserts in the background, in batches
+        writer.insert({"obs": obs, ...})
+
+Every method takes `table` ("" the default table).
 """
 
 import queue
@@ -11,7 +15,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import grpc
@@ -26,7 +30,8 @@ from replay_server.tensors import FieldSpec
 REQUEST_BYTES = 1 << 20  # episodes are packed into insert messages of about this size
 _SCALAR_INFO = ("num_episodes", "num_steps", "capacity_steps", "admission", "sampling",
                 "episodes_received", "steps_received", "steps_sampled", "batches_sampled",
-                "samples_per_insert", "groups_omitted", "metadata_bytes")
+                "samples_per_insert", "groups_omitted", "metadata_bytes", "table")
+WINDOWS = {"overlapping": replay_pb2.WINDOWS_OVERLAPPING, "inside": replay_pb2.WINDOWS_INSIDE}
 
 
 @dataclass(frozen=True)
@@ -34,6 +39,7 @@ class InsertResult:
     received: int
     admitted: int
     duplicate: bool = False  # an earlier attempt with this insert_id was committed
+    ids: list[int] = field(default_factory=list)  # per episode, in order
 
 
 class ReplayClient:
@@ -53,9 +59,9 @@ class ReplayClient:
         self._insert_rpc = self._channel.stream_unary(
             f"/{wire.SERVICE}/InsertEpisodes", request_serializer=None,
             response_deserializer=replay_pb2.InsertEpisodesResponse.FromString)
-        self._sample_rpc = self._channel.unary_stream(
-            f"/{wire.SERVICE}/SampleSequences",
-            request_serializer=replay_pb2.SampleSequencesRequest.SerializeToString,
+        self._sample_rpc = self._channel.stream_stream(
+            f"/{wire.SERVICE}/SampleStream",
+            request_serializer=replay_pb2.SampleStreamRequest.SerializeToString,
             response_deserializer=None)
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
         self.address = address
@@ -90,10 +96,11 @@ class ReplayClient:
     def insert(self, episodes: Sequence[Mapping[str, np.ndarray]],
                metadata: Mapping[str, str] | Sequence[Mapping[str, str]] | None = None,
                scores: Sequence[float] | None = None, timeout: float | None = None,
-               insert_id: str | None = None) -> InsertResult:
+               insert_id: str | None = None, table: str = "") -> InsertResult:
         """Inserts episodes (dicts of arrays [T, ...]) in one all-or-nothing stream, exactly
         once: every attempt carries the same insert_id (a fresh one unless given; pass your
-        own to retry across calls, e.g. after a DEADLINE_EXCEEDED)."""
+        own to retry across calls, e.g. after a DEADLINE_EXCEEDED). One round trip per call:
+        an agent inserting an episode at a time should use `writer()`."""
         episodes = list(episodes)
         if metadata is None or isinstance(metadata, Mapping):
             metadata = [metadata or {}] * len(episodes)
@@ -104,23 +111,54 @@ class ReplayClient:
         insert_id = insert_id or uuid.uuid4().hex
         # A retry needs a fresh request stream, so the call is rebuilt on each attempt.
         response = self._call(
-            lambda **kw: self._insert_rpc(_requests(episodes, metadata, scores, insert_id), **kw),
+            lambda **kw: self._insert_rpc(
+                _requests(episodes, metadata, scores, insert_id, table), **kw),
             timeout=timeout)
         return InsertResult(response.episodes_received, response.episodes_admitted,
-                            response.duplicate)
+                            response.duplicate, list(response.episode_ids))
+
+    def writer(self, table: str = "", max_queued: int = 256, max_batch: int = 64) -> "EpisodeWriter":
+        """A background writer: `insert` returns at once, episodes go in batches."""
+        return EpisodeWriter(self, table, max_queued, max_batch)
 
     def sample(self, batch_size: int, sequence_length: int, num_batches: int = 0,
-               prefetch: int = 4, timeout_seconds: float = 0.0,
-               max_message_bytes: int = 0) -> "BatchIterator":
-        """Batches (dicts of [B, L, ...] arrays) read ahead by a background thread."""
+               prefetch: int = 2, timeout_seconds: float = 0.0, max_message_bytes: int = 0,
+               table: str = "", windows: str = "overlapping") -> "BatchIterator":
+        """Batches (dicts of [B, L, ...] arrays, and per row `episode_id` and `episode_start`)
+        read ahead by a background thread; the server runs at most `prefetch` batches ahead
+        of what the caller has taken. windows: "overlapping" (sequence learners) or "inside"
+        (transition learners; see replay.proto's Windows)."""
+        if windows not in WINDOWS:
+            raise ValueError(f"windows: {windows!r}; choose from {sorted(WINDOWS)}")
         request = replay_pb2.SampleSequencesRequest(
             batch_size=batch_size, sequence_length=sequence_length, num_batches=num_batches,
-            timeout_seconds=timeout_seconds, max_message_bytes=max_message_bytes)
-        return BatchIterator(self, request, prefetch)
+            timeout_seconds=timeout_seconds, max_message_bytes=max_message_bytes, table=table,
+            windows=WINDOWS[windows], prefetch_batches=prefetch)
+        return BatchIterator(self, request)
 
-    def info(self, group_by: str = "") -> dict:
-        response = self._call(self._stub.GetInfo, replay_pb2.GetInfoRequest(group_by=group_by))
+    def update_priorities(self, episode_ids: Sequence[int], scores: Sequence[float],
+                          table: str = "") -> tuple[int, int]:
+        """Sets episodes' scores (durably, all or nothing); returns (updated, missing)."""
+        response = self._call(self._stub.UpdatePriorities, replay_pb2.UpdatePrioritiesRequest(
+            table=table, episode_ids=episode_ids, scores=scores))
+        return response.updated, response.missing
+
+    def remove(self, episode_ids: Sequence[int], table: str = "") -> tuple[int, int]:
+        """Removes episodes (durably); returns (removed, missing)."""
+        response = self._call(self._stub.RemoveEpisodes, replay_pb2.RemoveEpisodesRequest(
+            table=table, episode_ids=episode_ids))
+        return response.removed, response.missing
+
+    def reset(self, table: str = "") -> int:
+        """Removes every episode of the table (durably); returns how many."""
+        return self._call(self._stub.ResetTable,
+                          replay_pb2.ResetTableRequest(table=table)).episodes_removed
+
+    def info(self, group_by: str = "", table: str = "") -> dict:
+        response = self._call(self._stub.GetInfo,
+                              replay_pb2.GetInfoRequest(group_by=group_by, table=table))
         info = {name: getattr(response, name) for name in _SCALAR_INFO}
+        info["tables"] = list(response.tables)
         info["signature"] = {s.name: FieldSpec(s.dtype, tuple(s.shape)) for s in response.signature}
         info["episodes_by_group"] = dict(response.episodes_by_group)
         info["steps_by_group"] = dict(response.steps_by_group)
@@ -128,8 +166,8 @@ class ReplayClient:
                           for f in response.limits.DESCRIPTOR.fields}
         return info
 
-    def checkpoint(self) -> str:
-        return self._call(self._stub.Checkpoint, replay_pb2.CheckpointRequest()).path
+    def checkpoint(self, table: str = "") -> str:
+        return self._call(self._stub.Checkpoint, replay_pb2.CheckpointRequest(table=table)).path
 
     def close(self) -> None:
         self._channel.close()
@@ -141,35 +179,38 @@ class ReplayClient:
         self.close()
 
 
-def _requests(episodes, metadata, scores, insert_id: str) -> Iterator[bytes]:
+def _requests(episodes, metadata, scores, insert_id: str, table: str) -> Iterator[bytes]:
     """Encodes lazily, so encoding overlaps sending; episodes are grouped into requests of
-    about REQUEST_BYTES (a large episode goes alone); the first carries the insert_id."""
+    about REQUEST_BYTES (a large episode goes alone); the first carries the insert_id and
+    the table."""
     group, size, first = [], 0, True
     for fields, meta, score in zip(episodes, metadata, scores):
         parts = wire.encode_episode({k: np.asarray(v) for k, v in fields.items()}, meta, score)
         nbytes = sum(len(p) for p in parts)
         if group and size + nbytes > REQUEST_BYTES:
-            yield wire.encode_insert_request(group, insert_id if first else "")
+            yield wire.encode_insert_request(group, *((insert_id, table) if first else ()))
             group, size, first = [], 0, False
         group.append(parts)
         size += nbytes
-    if group:
-        yield wire.encode_insert_request(group, insert_id if first else "")
+    if group or first:
+        yield wire.encode_insert_request(group, *((insert_id, table) if first else ()))
 
 
 class BatchIterator:
     """Reassembles chunked batches in a background thread; iterate, then `close()`.
 
-    A stream the server drops as UNAVAILABLE is reopened with backoff (for the
-    batches still owed, when a count was asked for).
+    It reads SampleStream and acknowledges each batch as the caller takes it, so
+    the server runs at most `prefetch_batches` batches ahead (nothing stale piles
+    up, and a queue table hands out only what is read). A stream the server drops
+    as UNAVAILABLE is reopened with backoff (for the batches still owed, when a
+    count was asked for).
     """
 
     _DONE = object()
 
-    def __init__(self, client: ReplayClient, request: replay_pb2.SampleSequencesRequest,
-                 prefetch: int):
+    def __init__(self, client: ReplayClient, request: replay_pb2.SampleSequencesRequest):
         self._client, self._request = client, request
-        self._queue: queue.Queue = queue.Queue(maxsize=max(1, prefetch))
+        self._queue: queue.Queue = queue.Queue()  # bounded by the server's pacing
         self._closed = False
         self._stream = None
         self._thread = threading.Thread(target=self._run, daemon=True, name="replay-prefetch")
@@ -183,10 +224,12 @@ class BatchIterator:
                 request = replay_pb2.SampleSequencesRequest()
                 request.CopyFrom(self._request)
                 request.num_batches = remaining
-                self._stream = self._client._sample_rpc(request, metadata=self._client._metadata)
+                acks = queue.Queue()  # this stream's: a reopened one counts afresh
+                self._stream = self._client._sample_rpc(_stream_requests(request, acks),
+                                                        metadata=self._client._metadata)
                 try:
                     for batch in self._batches(self._stream):
-                        self._put(batch)
+                        self._queue.put((batch, acks))
                         delivered, failures = delivered + 1, 0
                     break
                 except grpc.RpcError as e:
@@ -196,32 +239,28 @@ class BatchIterator:
                         raise
                     time.sleep(self._client.backoff * 2 ** failures)
                     failures += 1
-            self._put(self._DONE)
+                finally:
+                    acks.put(None)  # ends the request side
+            self._queue.put(self._DONE)
         except BaseException as e:  # surfaced to the consumer, not lost in the thread
-            self._put(e)
+            self._queue.put(e)
 
     def _batches(self, stream) -> Iterator[dict[str, np.ndarray]]:
         batch = None
         for data in stream:
-            chunk, _, row_start, last_chunk = wire.decode_sample_response(data)
-            if row_start == 0 and last_chunk:
-                yield chunk  # the whole batch in one message: read-only views, no copy
+            chunk = wire.decode_sample_response(data)
+            keys = {"episode_id": np.asarray(chunk.episode_ids, np.int64),
+                    "episode_start": np.asarray(chunk.starts, np.int64)}
+            if chunk.row_start == 0 and chunk.last_chunk:
+                yield {**chunk.fields, **keys}  # one message: read-only views, no copy
                 continue
-            if row_start == 0:
+            if chunk.row_start == 0:
                 batch = {name: np.empty((self._request.batch_size, *a.shape[1:]), a.dtype)
-                         for name, a in chunk.items()}
-            for name, array in chunk.items():
-                batch[name][row_start: row_start + len(array)] = array
-            if last_chunk:
+                         for name, a in {**chunk.fields, **keys}.items()}
+            for name, array in {**chunk.fields, **keys}.items():
+                batch[name][chunk.row_start: chunk.row_start + len(array)] = array
+            if chunk.last_chunk:
                 yield batch
-
-    def _put(self, item) -> None:
-        while not self._closed:
-            try:
-                self._queue.put(item, timeout=0.1)
-                return
-            except queue.Full:
-                continue
 
     def __iter__(self):
         return self
@@ -233,7 +272,9 @@ class BatchIterator:
             if item is self._DONE:
                 raise StopIteration
             raise item
-        return item
+        batch, acks = item
+        acks.put(1)
+        return batch
 
     def close(self) -> None:
         self._closed = True
@@ -247,3 +288,98 @@ class BatchIterator:
     def __exit__(self, *exc):
         self.close()
 
+
+def _stream_requests(request: replay_pb2.SampleSequencesRequest,
+                     acks: queue.Queue) -> Iterator[replay_pb2.SampleStreamRequest]:
+    """SampleStream's requests: the request, then an acknowledgement per batch taken."""
+    yield replay_pb2.SampleStreamRequest(request=request)
+    while (taken := acks.get()) is not None:
+        yield replay_pb2.SampleStreamRequest(batches_taken=taken)
+
+
+class EpisodeWriter:
+    """Inserts in the background: `insert` queues an episode and returns; a thread sends
+    what is queued as one exactly-once stream of up to `max_batch` episodes at a time.
+
+    At most `max_queued` episodes wait (then `insert` blocks). A failed send is not
+    retried beyond the client's own UNAVAILABLE retries: its error is raised by the next
+    `insert`, `flush` or `close`, and its episodes, and those sent from the queue before
+    the error is raised, are dropped. `flush` waits until everything queued is sent and
+    returns the ids given since the last flush, in insertion order.
+    """
+
+    def __init__(self, client: ReplayClient, table: str, max_queued: int, max_batch: int):
+        if max_queued < 1 or max_batch < 1:
+            raise ValueError(f"max_queued ({max_queued}) and max_batch ({max_batch}) must be >= 1")
+        self._client, self._table, self._max_batch = client, table, max_batch
+        self._queue: queue.Queue = queue.Queue(maxsize=max_queued)
+        self._error: BaseException | None = None
+        self._ids: list[int] = []
+        self._lock = threading.Lock()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, daemon=True, name="replay-writer")
+        self._thread.start()
+
+    def insert(self, episode: Mapping[str, np.ndarray], metadata: Mapping[str, str] | None = None,
+               score: float = 0.0) -> None:
+        self._raise_error()
+        if self._closed:
+            raise ValueError("insert: the writer is closed")
+        self._queue.put((episode, dict(metadata or {}), float(score)))
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            batch = [item]
+            while len(batch) < self._max_batch:
+                try:
+                    more = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if more is None:
+                    self._queue.put(None)  # stop after this batch
+                    break
+                batch.append(more)
+            try:
+                if self._error is None:
+                    result = self._client.insert([b[0] for b in batch], [b[1] for b in batch],
+                                                 [b[2] for b in batch], table=self._table)
+                    with self._lock:
+                        self._ids += result.ids
+            except BaseException as e:  # raised in the caller's thread
+                self._error = e
+            finally:
+                for _ in batch:
+                    self._queue.task_done()
+
+    def _raise_error(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    def flush(self) -> list[int]:
+        """Waits until every queued episode is sent; returns the ids given since the last flush."""
+        self._queue.join()
+        self._raise_error()
+        with self._lock:
+            ids, self._ids = self._ids, []
+        return ids
+
+    def close(self) -> list[int]:
+        """Flushes and stops the thread (raises a send's error, like `flush`)."""
+        if self._closed:
+            return []
+        try:
+            return self.flush()
+        finally:
+            self._closed = True
+            self._queue.put(None)
+            self._thread.join()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -20,6 +20,10 @@ class FailedPrecondition(ReplayError):
     code = grpc.StatusCode.FAILED_PRECONDITION
 
 
+class NotFound(ReplayError):
+    code = grpc.StatusCode.NOT_FOUND
+
+
 class ResourceExhausted(ReplayError):
     code = grpc.StatusCode.RESOURCE_EXHAUSTED
 

@@ -42,7 +42,8 @@ class UndoPoint:
     """The changes an `Index` made since `Index.undo_point`, newest last."""
 
     def __init__(self):
-        self.changes: list[tuple[bool, Entry]] = []  # (added, entry)
+        # ("add", entry, _), ("remove", entry, _) or ("score", entry, the score before)
+        self.changes: list[tuple[str, Entry, float]] = []
 
 
 class Index:
@@ -62,14 +63,21 @@ class Index:
         self.entries[entry.id] = entry
         self._count(entry, +1)
         if self._undo is not None:
-            self._undo.changes.append((True, entry))
+            self._undo.changes.append(("add", entry, 0.0))
 
     def remove(self, episode_id: int) -> Entry:
         entry = self.entries.pop(episode_id)
         self._count(entry, -1)
         if self._undo is not None:
-            self._undo.changes.append((False, entry))
+            self._undo.changes.append(("remove", entry, 0.0))
         return entry
+
+    def set_score(self, episode_id: int, score: float) -> None:
+        entry = self.entries[episode_id]
+        if self._undo is not None:
+            self._undo.changes.append(("score", entry, entry.score))
+        entry.score = score
+        self.version += 1
 
     def _count(self, entry: Entry, sign: int) -> None:
         self.num_steps += sign * entry.steps
@@ -86,7 +94,7 @@ class Index:
         return self._undo
 
     def rollback(self, point: UndoPoint) -> None:
-        """Puts the entries, their order and num_steps back as they were at `point`; O(N).
+        """Puts the entries, their order, scores and num_steps back as they were at `point`; O(N).
 
         The version still moves forward: an array cached for a version reached
         after `point` must not be taken for the restored entries.
@@ -94,8 +102,10 @@ class Index:
         if point is not self._undo:
             raise ValueError("not the latest undo point")
         reinserted = False
-        for added, entry in reversed(point.changes):
-            if added:
+        for change, entry, score in reversed(point.changes):
+            if change == "score":
+                entry.score = score
+            elif change == "add":
                 del self.entries[entry.id]
                 self._count(entry, -1)
             else:

@@ -1,4 +1,4 @@
-"""The gRPC face of the buffer (grpc.aio): ReplayService, auth, health and reflection.
+"""The gRPC face of the tables (grpc.aio): ReplayService, auth, health and reflection.
 
 The RPCs run as coroutines on one event loop thread; their blocking work
 (decoding, disk writes, commits, reads) runs in two small thread pools, one for
@@ -26,21 +26,24 @@ from google.protobuf.message import DecodeError
 from grpc_reflection.v1alpha import reflection
 
 from replay_server import wire
-from replay_server.buffer import ReplayBuffer, SampledRows
-from replay_server.errors import DeadlineExceeded, InvalidArgument, ReplayError, Unavailable
+from replay_server.batches import SampledRows
+from replay_server.buffer import ReplayBuffer
+from replay_server.errors import (DeadlineExceeded, InvalidArgument, NotFound, ReplayError,
+                                  Unavailable)
 from replay_server.proto import replay_pb2
 from replay_server.staging import InsertStream
 from replay_server.tensors import clip, to_array
 
 log = logging.getLogger("replay_server")
 DEFAULT_CHUNK_BYTES = 1 << 20
+DEFAULT_PREFETCH, MAX_PREFETCH = 2, 64  # SampleStream batches sent ahead of acknowledgements
 MAX_DETAILS = 4096  # characters of an error message (gRPC refuses trailers over 16 KiB)
 _WAIT_POLL = 1.0  # seconds between checks of a waiting sampler's deadline and cancellation
 
 
 class ReplayServicer:
-    def __init__(self, buffer: ReplayBuffer, options: "ServerOptions"):
-        self.buffer = buffer
+    def __init__(self, tables: dict[str, ReplayBuffer], options: "ServerOptions"):
+        self.tables = tables
         self.max_message_bytes = options.max_message_bytes
         self._stall_seconds = options.stall_seconds
         self._max_calls, self._calls = options.max_concurrent_rpcs, 0
@@ -50,7 +53,20 @@ class ReplayServicer:
         self._insert_pool = futures.ThreadPoolExecutor(options.workers, thread_name_prefix="insert")
         self._sample_pool = futures.ThreadPoolExecutor(options.workers, thread_name_prefix="sample")
         self._changed = asyncio.Event()
-        buffer.on_change.append(lambda: self._loop.call_soon_threadsafe(self._wake_samplers))
+        self._rejections = RejectionLog()
+        for table in tables.values():
+            table.on_change.append(lambda: self._loop.call_soon_threadsafe(self._wake_samplers))
+
+    def _table(self, name: str) -> ReplayBuffer:
+        try:
+            return self.tables[name]
+        except KeyError:
+            raise NotFound(f"table: no table {clip(name)!r} on this server; it holds "
+                           f"{sorted(self.tables)}") from None
+
+    async def _abort(self, context, error: Exception) -> None:
+        self._rejections.note(context, error)
+        await _abort(context, error)
 
     def _wake_samplers(self) -> None:
         self._changed.set()
@@ -63,28 +79,50 @@ class ReplayServicer:
         return await self._loop.run_in_executor(self._sample_pool, functools.partial(fn, *args))
 
     async def InsertEpisodes(self, request_iterator, context):
-        """Requests arrive as raw bytes (see wire.py) and are decoded into zero-copy views."""
-        stream = None
+        """Requests arrive as raw bytes (see wire.py) and are decoded into zero-copy views;
+        the first names the table."""
+        stream, staging = None, None
         try:
-            stream = self.buffer.insert_stream()
             number = 0
             async for data in request_iterator:
-                number = await self._insert_work(self._stage, stream, data, number)
-            received, admitted, duplicate = await self._insert_work(stream.commit)
+                staging = self._insert_pool.submit(self._stage, stream, data, number)
+                stream, number = await asyncio.wrap_future(staging)
+                staging = None
+            committed = await self._insert_work(stream.commit) if stream else None
         except Exception as e:
             if stream is not None:
                 await self._insert_work(stream.discard)
-            await _abort(context, e)
+            await self._abort(context, e)
         except asyncio.CancelledError:  # the client went away; a commit under way completes
+            if staging is not None:  # it may open the stream: discard what it returns
+                staging.add_done_callback(_discard_staged)
             if stream is not None:
                 self._insert_pool.submit(stream.discard)
             raise
+        if committed is None:
+            return replay_pb2.InsertEpisodesResponse()
         return replay_pb2.InsertEpisodesResponse(
-            episodes_received=received, episodes_admitted=admitted, duplicate=duplicate)
+            episodes_received=committed.received, episodes_admitted=committed.admitted,
+            duplicate=committed.duplicate, episode_ids=committed.ids)
 
-    def _stage(self, stream: InsertStream, data: bytes, number: int) -> int:
-        """Validates and stages one request's episodes; returns the next episode number."""
-        episodes, insert_id = wire.decode_insert_request(data)
+    def _stage(self, stream: InsertStream | None, data: bytes,
+               number: int) -> tuple[InsertStream, int]:
+        """Validates and stages one request's episodes (the first request opens the stream on
+        its table); returns the stream and the next episode number."""
+        episodes, insert_id, table = wire.decode_insert_request(data)
+        if stream is not None:
+            if table and table != stream.buffer.name:
+                raise InvalidArgument(f"table: {clip(table)!r} differs from the stream's first "
+                                      f"{stream.buffer.name!r}")
+            return stream, self._stage_into(stream, episodes, insert_id, number)
+        stream = self._table(table).insert_stream()
+        try:
+            return stream, self._stage_into(stream, episodes, insert_id, number)
+        except BaseException:  # the caller never sees this stream
+            stream.discard()
+            raise
+
+    def _stage_into(self, stream: InsertStream, episodes, insert_id: str, number: int) -> int:
         if insert_id:
             stream.set_insert_id(insert_id)
         if stream.duplicate_of:
@@ -98,31 +136,60 @@ class ReplayServicer:
         return number
 
     async def SampleSequences(self, data, context):
-        """A coroutine writing to the context, not an async generator: a cancelled call then
-        raises CancelledError at the await, and `finally` closes the batch's files at once."""
         try:
             request = _parse(replay_pb2.SampleSequencesRequest, data)
-            limit = self._check_sample_request(request)
-            rng = np.random.default_rng([self._seed, next(self._streams)])
-            batches = range(request.num_batches) if request.num_batches else itertools.count()
-            for batch_index in batches:
-                rows = await self._next_batch(request, rng, limit, context)
-                reading = None  # a chunk being read: the files close once it is done
-                try:
-                    per_message = wire.max_rows_per_message(rows.specs(), limit)
-                    for start in range(0, request.batch_size, per_message):
-                        reading = self._sample_pool.submit(
-                            _chunk, rows, batch_index, start, per_message, request.batch_size)
-                        message = await asyncio.wrap_future(reading)
-                        reading = None
-                        await self._write(context, message)
-                finally:
-                    if reading is None:
-                        rows.close()
-                    else:
-                        reading.add_done_callback(lambda _: rows.close())
+            await self._send_batches(request, context, credit=None)
         except Exception as e:
-            await _abort(context, e)
+            await self._abort(context, e)
+
+    async def SampleStream(self, request_iterator, context):
+        """SampleSequences paced by the client: at most prefetch_batches batches beyond those
+        it has acknowledged (`Credit`)."""
+        acks = None
+        try:
+            first = await anext(aiter(request_iterator), None)
+            if first is None:
+                return
+            request = _parse(replay_pb2.SampleStreamRequest, first).request
+            depth = request.prefetch_batches or DEFAULT_PREFETCH
+            if not 0 < depth <= MAX_PREFETCH:
+                raise InvalidArgument(f"prefetch_batches: must be in [0, {MAX_PREFETCH}], "
+                                      f"got {request.prefetch_batches}")
+            credit = Credit(depth)
+            acks = asyncio.ensure_future(credit.read_acks(request_iterator))
+            await self._send_batches(request, context, credit)
+        except Exception as e:
+            await self._abort(context, e)
+        finally:
+            if acks is not None:
+                acks.cancel()
+
+    async def _send_batches(self, request, context, credit: "Credit | None") -> None:
+        """Writes to the context, not an async generator: a cancelled call then raises
+        CancelledError at the await, and `finally` closes the batch's files at once."""
+        table = self._table(request.table)
+        limit = self._check_sample_request(table, request)
+        inside = request.windows == replay_pb2.WINDOWS_INSIDE
+        rng = np.random.default_rng([self._seed, next(self._streams)])
+        batches = range(request.num_batches) if request.num_batches else itertools.count()
+        for batch_index in batches:
+            if credit is not None and not await credit.take():
+                return  # the client closed its side and has taken what it allowed
+            rows = await self._next_batch(table, request, inside, rng, limit, context)
+            reading = None  # a chunk being read: the files close once it is done
+            try:
+                per_message = wire.max_rows_per_message(rows.specs(), limit)
+                for start in range(0, request.batch_size, per_message):
+                    reading = self._sample_pool.submit(
+                        _chunk, rows, batch_index, start, per_message, request.batch_size)
+                    message = await asyncio.wrap_future(reading)
+                    reading = None
+                    await self._write(context, message)
+            finally:
+                if reading is None:
+                    rows.close()
+                else:
+                    reading.add_done_callback(lambda _: rows.close())
 
     async def _write(self, context, message: bytes) -> None:
         """Sends one message; a client that takes none for --stall-seconds loses the call
@@ -149,7 +216,7 @@ class ReplayServicer:
                 self._calls -= 1
         return call
 
-    def _check_sample_request(self, request) -> int:
+    def _check_sample_request(self, table: ReplayBuffer, request) -> int:
         """The request's bounds; returns its message size limit."""
         for name in ("num_batches", "max_message_bytes"):
             if getattr(request, name) < 0:
@@ -157,16 +224,20 @@ class ReplayServicer:
         if not (math.isfinite(request.timeout_seconds) and request.timeout_seconds >= 0):
             raise InvalidArgument(f"timeout_seconds: must be finite and >= 0, "
                                   f"got {request.timeout_seconds}")
-        self.buffer.check_sample_request(request.batch_size, request.sequence_length)
+        if request.windows not in replay_pb2.Windows.values():
+            raise InvalidArgument(f"windows: unknown value {request.windows}; choose from "
+                                  f"{dict(replay_pb2.Windows.items())}")
+        table.check_sample_request(request.batch_size, request.sequence_length)
         return min(request.max_message_bytes or DEFAULT_CHUNK_BYTES, self.max_message_bytes)
 
-    async def _next_batch(self, request, rng, limit: int, context) -> SampledRows:
+    async def _next_batch(self, table: ReplayBuffer, request, inside: bool, rng, limit: int,
+                          context) -> SampledRows:
         """Samples one batch, waiting (on an event, not a thread) while the rate limiter says so."""
         deadline = _deadline(request.timeout_seconds, context)
         while True:
             changed = self._changed  # taken first: a commit after this point wakes the wait
-            work = self._sample_pool.submit(self.buffer.sample, request.batch_size,
-                                            request.sequence_length, rng, limit)
+            work = self._sample_pool.submit(table.sample, request.batch_size,
+                                            request.sequence_length, rng, limit, inside)
             try:
                 rows = await asyncio.wrap_future(work)
             except asyncio.CancelledError:  # the draw may finish anyway: close what it opened
@@ -174,7 +245,9 @@ class ReplayServicer:
                 raise
             if rows is not None:
                 return rows
-            reason = self.buffer.blocked_reason() or "a commit being journaled"
+            reason = table.blocked_reason() or (
+                f"the queue holds fewer than {request.batch_size} episodes"
+                if table.selector.consumes else "a commit being journaled")
             remaining = None if deadline is None else deadline - time.monotonic()
             if remaining is not None and remaining <= 0:
                 raise DeadlineExceeded(f"rate limiter: {reason}")
@@ -182,33 +255,132 @@ class ReplayServicer:
                 await asyncio.wait_for(changed.wait(), min(remaining or _WAIT_POLL, _WAIT_POLL))
             except TimeoutError:
                 pass
-            if self.buffer.closing:
+            if table.closing:
                 raise Unavailable(f"sampling stopped while waiting: {reason}")
 
     async def GetInfo(self, data, context):
         try:
             request = _parse(replay_pb2.GetInfoRequest, data)
-            info = await self._sample_work(self.buffer.info, request.group_by,
+            table = self._table(request.table)
+            info = await self._sample_work(table.info, request.group_by,
                                            self.max_message_bytes // 4)
         except Exception as e:
-            await _abort(context, e)
+            await self._abort(context, e)
         signature = [replay_pb2.FieldSpec(name=name, dtype=spec.dtype, shape=spec.shape)
                      for name, spec in info.pop("signature").items()]
         limits = replay_pb2.ServerLimits(max_message_bytes=self.max_message_bytes,
-                                         **self.buffer.limits())
-        return replay_pb2.GetInfoResponse(signature=signature, limits=limits, **info)
+                                         max_prefetch_batches=MAX_PREFETCH, **table.limits())
+        return replay_pb2.GetInfoResponse(signature=signature, limits=limits, table=request.table,
+                                          tables=sorted(self.tables), **info)
 
     async def Checkpoint(self, data, context):
         try:
-            _parse(replay_pb2.CheckpointRequest, data)
-            path = await self._insert_work(self.buffer.checkpoint)
+            request = _parse(replay_pb2.CheckpointRequest, data)
+            path = await self._insert_work(self._table(request.table).checkpoint)
         except Exception as e:
-            await _abort(context, e)
+            await self._abort(context, e)
         return replay_pb2.CheckpointResponse(path=str(path))
+
+    async def UpdatePriorities(self, data, context):
+        try:
+            request = _parse(replay_pb2.UpdatePrioritiesRequest, data)
+            table = self._table(request.table)
+            updated, missing = await self._insert_work(
+                table.update_priorities, list(request.episode_ids), list(request.scores))
+        except Exception as e:
+            await self._abort(context, e)
+        return replay_pb2.UpdatePrioritiesResponse(updated=updated, missing=missing)
+
+    async def RemoveEpisodes(self, data, context):
+        try:
+            request = _parse(replay_pb2.RemoveEpisodesRequest, data)
+            table = self._table(request.table)
+            removed, missing = await self._insert_work(table.remove_episodes,
+                                                       list(request.episode_ids))
+        except Exception as e:
+            await self._abort(context, e)
+        return replay_pb2.RemoveEpisodesResponse(removed=removed, missing=missing)
+
+    async def ResetTable(self, data, context):
+        try:
+            request = _parse(replay_pb2.ResetTableRequest, data)
+            removed = await self._insert_work(self._table(request.table).reset)
+        except Exception as e:
+            await self._abort(context, e)
+        return replay_pb2.ResetTableResponse(episodes_removed=removed)
 
     def shutdown_pools(self) -> None:
         for pool in (self._insert_pool, self._sample_pool):
             pool.shutdown(wait=True)
+
+
+class Credit:
+    """SampleStream's pacing: a batch may start while fewer than `depth` sent batches are
+    unacknowledged; once the client has closed its side, the stream ends when the credit
+    runs out."""
+
+    def __init__(self, depth: int):
+        self.depth = depth
+        self.started = self.acknowledged = 0
+        self._ended = False
+        self._error: ReplayError | None = None
+        self._event = asyncio.Event()
+
+    async def read_acks(self, request_iterator) -> None:
+        try:
+            async for data in request_iterator:
+                taken = _parse(replay_pb2.SampleStreamRequest, data).batches_taken
+                if not 0 <= taken <= self.started - self.acknowledged:
+                    raise InvalidArgument(
+                        f"batches_taken: {taken} would acknowledge {self.acknowledged + taken} "
+                        f"batches in all; {self.started} were sent")
+                self.acknowledged += taken
+                self._event.set()
+        except ReplayError as e:
+            self._error = e
+        finally:
+            self._ended = True
+            self._event.set()
+
+    async def take(self) -> bool:
+        """Waits until a batch may start; False once none will be allowed again."""
+        while True:
+            if self._error is not None:
+                raise self._error
+            if self.started < self.acknowledged + self.depth:
+                self.started += 1
+                return True
+            if self._ended:
+                return False
+            self._event.clear()
+            await self._event.wait()
+
+
+class RejectionLog:
+    """Logs refused requests (status, peer, message) for operators, at most one line
+    per status every `interval` seconds, with a count of those not shown."""
+
+    def __init__(self, interval: float = 10.0):
+        self.interval = interval
+        self._last: dict[grpc.StatusCode, float] = {}
+        self._suppressed: dict[grpc.StatusCode, int] = {}
+
+    def note(self, context, error: Exception) -> None:
+        if not isinstance(error, ReplayError):
+            return  # logged as a bug by _abort
+        now, code = time.monotonic(), error.code
+        if now - self._last.get(code, -math.inf) < self.interval:
+            self._suppressed[code] = self._suppressed.get(code, 0) + 1
+            return
+        suppressed = self._suppressed.pop(code, 0)
+        self._last[code] = now
+        log.warning("refused %s from %s: %s%s", code.name, context.peer(), clip(str(error), 300),
+                    f" ({suppressed} more {code.name} since the last such line)" if suppressed else "")
+
+
+def _discard_staged(work: futures.Future) -> None:
+    if not work.cancelled() and work.exception() is None:
+        work.result()[0].discard()
 
 
 def _close_rows(work: futures.Future) -> None:
@@ -244,7 +416,8 @@ def _chunk(rows: SampledRows, batch_index: int, start: int, per_message: int,
     """Rows [start, start + per_message) of a batch as one message (reads from disk)."""
     stop = min(start + per_message, batch_size)
     return wire.encode_sample_chunk(rows.specs(), stop - start, functools.partial(rows.read, start),
-                                    batch_index, start, stop == batch_size)
+                                    batch_index, start, stop == batch_size,
+                                    rows.ids[start:stop], rows.starts[start:stop])
 
 
 def _handlers(servicer: ReplayServicer) -> grpc.GenericRpcHandler:
@@ -256,12 +429,12 @@ def _handlers(servicer: ReplayServicer) -> grpc.GenericRpcHandler:
             count(servicer.InsertEpisodes),
             response_serializer=replay_pb2.InsertEpisodesResponse.SerializeToString),
         "SampleSequences": grpc.unary_stream_rpc_method_handler(count(servicer.SampleSequences)),
-        "GetInfo": grpc.unary_unary_rpc_method_handler(
-            count(servicer.GetInfo),
-            response_serializer=replay_pb2.GetInfoResponse.SerializeToString),
-        "Checkpoint": grpc.unary_unary_rpc_method_handler(
-            count(servicer.Checkpoint),
-            response_serializer=replay_pb2.CheckpointResponse.SerializeToString),
+        "SampleStream": grpc.stream_stream_rpc_method_handler(count(servicer.SampleStream)),
+        **{name: grpc.unary_unary_rpc_method_handler(
+            count(getattr(servicer, name)),
+            response_serializer=getattr(replay_pb2, f"{name}Response").SerializeToString)
+           for name in ("GetInfo", "Checkpoint", "UpdatePriorities", "RemoveEpisodes",
+                        "ResetTable")},
     }
     return grpc.method_handlers_generic_handler(wire.SERVICE, methods)
 
@@ -311,22 +484,27 @@ class ServerOptions:
 
 
 class ReplayServer:
-    """A started gRPC server around a buffer, its event loop on a thread of its own;
+    """A started gRPC server around its tables, its event loop on a thread of its own;
     `stop` drains it the graceful way."""
 
-    def __init__(self, buffer: ReplayBuffer, options: ServerOptions):
-        self.buffer = buffer
+    def __init__(self, tables: dict[str, ReplayBuffer], options: ServerOptions):
+        self.tables = tables
         self._loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self._loop.run_forever, name="grpc-aio",
                                         daemon=True)
         self._thread.start()
+        self.servicer: ReplayServicer | None = None
         try:
             self.port = self._run(self._start(options))
         except BaseException:
+            self._detach()
             self._close_loop()
+            if self.servicer is not None:
+                self.servicer.shutdown_pools()
             raise
-        buffer.on_failed.append(lambda reason: asyncio.run_coroutine_threadsafe(
-            self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING), self._loop))
+        for table in tables.values():  # a table that stops writing fails the whole server's health
+            table.on_failed.append(lambda reason: asyncio.run_coroutine_threadsafe(
+                self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING), self._loop))
 
     def _run(self, coroutine):
         return asyncio.run_coroutine_threadsafe(coroutine, self._loop).result()
@@ -337,7 +515,7 @@ class ReplayServer:
                            ("grpc.so_reuseport", 0)]  # a second server on a busy port must fail
         interceptors = [BearerTokenInterceptor(options.auth_token)] if options.auth_token else []
         self.server = grpc.aio.server(options=channel_options, interceptors=interceptors)
-        self.servicer = ReplayServicer(self.buffer, options)
+        self.servicer = ReplayServicer(self.tables, options)
         self.server.add_generic_rpc_handlers((_handlers(self.servicer),))
         self.health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
@@ -364,23 +542,41 @@ class ReplayServer:
 
     async def _stop(self, grace: float) -> None:
         await self.health.enter_graceful_shutdown()
-        self.buffer.begin_closing()
+        for table in self.tables.values():
+            table.begin_closing()
         await self.server.stop(grace)
 
     def stop(self, grace: float) -> None:
         """NOT_SERVING, refuse new inserts, let in-flight calls finish, snapshot, stop.
-        Raises ReplayError when the final snapshot cannot be written (the journal still holds
-        every acknowledged episode)."""
+        Raises ReplayError when a table's final snapshot cannot be written (its journal still
+        holds every acknowledged episode)."""
         try:
             self._run(self._stop(grace))
             self.servicer.shutdown_pools()
         finally:
-            self.buffer.on_change.clear()  # they call into the loop, which is closing
-            self.buffer.on_failed.clear()
+            self._detach()
             self._close_loop()
-        self.buffer.close()
+        close_tables(self.tables)
+
+    def _detach(self) -> None:
+        for table in self.tables.values():
+            table.on_change.clear()  # they call into the loop, which is closing
+            table.on_failed.clear()
 
     def _close_loop(self) -> None:
         self._loop.call_soon_threadsafe(self._loop.stop)
         self._thread.join()
         self._loop.close()
+
+
+def close_tables(tables: dict[str, ReplayBuffer]) -> None:
+    """Closes every table (each writes its final snapshot); raises the first failure after
+    trying them all."""
+    failures = []
+    for name, table in tables.items():
+        try:
+            table.close()
+        except ReplayError as e:
+            failures.append(type(e)(f"table {name!r}: {e}"))
+    if failures:
+        raise failures[0]

@@ -21,7 +21,7 @@ from replay_server.storage import EpisodeLayout, remove_quietly, write_episode
 from replay_server.tensors import Signature, check_episode, check_metadata, signature_of
 
 if TYPE_CHECKING:
-    from replay_server.buffer import ReplayBuffer
+    from replay_server.buffer import Committed, ReplayBuffer
 
 MAX_INSERT_ID_BYTES = 128
 _READERS = {"coverage_field": "coverage admission embeds", "reward_field": "reward sampling sums"}
@@ -43,7 +43,7 @@ class InsertStream:
         self.signature = buffer.signature
         self.staged: list[StagedEpisode] = []
         self.insert_id = ""
-        self.duplicate_of: tuple[int, int] | None = None  # latched on the stream's first check
+        self.duplicate_of: "Committed | None" = None  # latched on the stream's first check
         self.staged_bytes = 0
         self.closed = False  # discarded: a late `add` (a cancelled call's) stages nothing
         self._lock = threading.Lock()
@@ -109,15 +109,15 @@ class InsertStream:
                 f"{where}: the stream has staged {self.staged_bytes} bytes, over {limit:.0f} "
                 "(--stage-factor x the buffer's capacity in bytes); send fewer episodes per call")
 
-    def commit(self) -> tuple[int, int, bool]:
+    def commit(self) -> "Committed":
         """See ReplayBuffer.commit; the staged files are moved in or removed either way."""
         with self._lock:
             try:
                 if self.closed:
                     raise Unavailable("insert stream: already ended (cancelled or failed)")
                 if self.duplicate_of:  # decided once per stream, even if it leaves the window
-                    return (*self.duplicate_of, True)
-                return self.buffer.commit(self) if self.staged else (0, 0, False)
+                    return self.duplicate_of
+                return self.buffer.commit(self)
             finally:
                 self._discard_locked()
 

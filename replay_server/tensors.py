@@ -15,8 +15,10 @@ DTYPES = frozenset({
     "uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64",
     "float16", "float32", "float64", "bool",
 })
-# Added to every sampled batch, so no episode may carry a field of this name.
+# Added to every sampled batch (the padding mask; and, by the Python client, each row's
+# episode id and start step), so no episode may carry a field of these names.
 VALID_FIELD = "valid"
+RESERVED_FIELDS = (VALID_FIELD, "episode_id", "episode_start")
 # Shape bounds: more dimensions than any real field has, or dimensions whose product (zeros
 # aside) no array could have, are refused before they can fix a signature.
 MAX_DIMS = 8
@@ -119,9 +121,10 @@ def check_episode(fields: dict[str, np.ndarray], signature: Signature | None, wh
         if not 0 < len(name.encode()) <= MAX_NAME_BYTES:
             raise InvalidArgument(f"{where}.fields: a field name of {len(name.encode())} bytes; "
                                   f"names have 1 to {MAX_NAME_BYTES}")
-    if VALID_FIELD in fields:
-        raise InvalidArgument(f"{where}.fields['{VALID_FIELD}']: the name is reserved for "
-                              "the padding mask of sampled batches")
+    for name in RESERVED_FIELDS:
+        if name in fields:
+            raise InvalidArgument(f"{where}.fields['{name}']: the name is reserved (sampled "
+                                  "batches carry it)")
     if signature is not None:
         missing = sorted(set(signature) - set(fields))
         extra = sorted(set(fields) - set(signature))

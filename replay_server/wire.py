@@ -168,20 +168,43 @@ def _episode(buf: memoryview) -> EpisodeView:
     return episode
 
 
-def decode_insert_request(data: bytes) -> tuple[list[EpisodeView], str]:
-    """(episodes, insert_id)."""
-    episodes, insert_id = [], ""
+def decode_insert_request(data: bytes) -> tuple[list[EpisodeView], str, str]:
+    """(episodes, insert_id, table)."""
+    episodes, insert_id, table = [], "", ""
     for field, wire_type, value in _fields(memoryview(data)):
         if field == 1 and wire_type == LENGTH:
             episodes.append(_episode(value))
         elif field == 2 and wire_type == LENGTH:
             insert_id = _text(value)
-    return episodes, insert_id
+        elif field == 3 and wire_type == LENGTH:
+            table = _text(value)
+    return episodes, insert_id, table
 
 
-def decode_sample_response(data: bytes) -> tuple[dict[str, np.ndarray], int, int, bool]:
-    """(fields as read-only views, batch_index, row_start, last_chunk)."""
-    fields, batch_index, row_start, last_chunk = {}, 0, 0, False
+def _int64s(wire_type: int, value, out: list[int]) -> None:
+    """Appends a repeated int64 field's values, packed or not."""
+    if wire_type == VARINT:
+        out.append(_signed(value))
+        return
+    pos = 0
+    while pos < len(value):
+        item, pos = _read_varint(value, pos)
+        out.append(_signed(item))
+
+
+@dataclass
+class SampleChunk:
+    fields: dict[str, np.ndarray]  # read-only views [rows, L, ...]
+    batch_index: int
+    row_start: int
+    last_chunk: bool
+    episode_ids: list[int]  # per row
+    starts: list[int]
+
+
+def decode_sample_response(data: bytes) -> SampleChunk:
+    chunk = SampleChunk({}, 0, 0, False, [], [])
+    fields = chunk.fields
     for field, wire_type, value in _fields(memoryview(data)):
         if field == 1 and wire_type == LENGTH:
             name, tensor = _map_entry(value, _tensor)
@@ -189,12 +212,16 @@ def decode_sample_response(data: bytes) -> tuple[dict[str, np.ndarray], int, int
                 raise ValueError(f"response field {name!r}: unknown dtype {tensor.dtype!r}")
             fields[name] = np.frombuffer(tensor.data, wire_dtype(tensor.dtype)).reshape(tensor.shape)
         elif field == 2 and wire_type == VARINT:
-            batch_index = _signed(value)
+            chunk.batch_index = _signed(value)
         elif field == 3 and wire_type == VARINT:
-            row_start = _signed(value)
+            chunk.row_start = _signed(value)
         elif field == 4 and wire_type == VARINT:
-            last_chunk = bool(value)
-    return fields, batch_index, row_start, last_chunk
+            chunk.last_chunk = bool(value)
+        elif field == 5 and wire_type in (VARINT, LENGTH):
+            _int64s(wire_type, value, chunk.episode_ids)
+        elif field == 6 and wire_type in (VARINT, LENGTH):
+            _int64s(wire_type, value, chunk.starts)
+    return chunk
 
 
 # ----- encoding
@@ -228,21 +255,28 @@ def encode_episode(fields: Mapping[str, np.ndarray], metadata: Mapping[str, str]
     return parts
 
 
-def encode_insert_request(episodes: list[list], insert_id: str = "") -> bytes:
+def encode_insert_request(episodes: list[list], insert_id: str = "", table: str = "") -> bytes:
     """One InsertEpisodesRequest from encode_episode parts: a single copy of the data."""
-    parts = [_string(2, insert_id)] if insert_id else []
+    parts = ([_string(2, insert_id)] if insert_id else []) + ([_string(3, table)] if table else [])
     for episode in episodes:
         parts += [_length_prefixed(1, sum(len(p) for p in episode)), *episode]
     return b"".join(parts)
 
 
+def _packed(field: int, values: list[int]) -> bytes:
+    data = b"".join(_varint(v) for v in values)
+    return _length_prefixed(field, len(data)) + data if data else b""
+
+
 def encode_sample_chunk(specs: Mapping[str, tuple[str, tuple[int, ...]]], rows: int,
                         fill: Callable[[dict[str, np.ndarray]], None], batch_index: int,
-                        row_start: int, last_chunk: bool) -> bytes:
+                        row_start: int, last_chunk: bool, episode_ids: list[int],
+                        starts: list[int]) -> bytes:
     """A SampleSequencesResponse whose field arrays [rows, *shape] `fill` writes in place."""
     headers, total = _chunk_layout(tuple(specs.items()), rows)
     trailer = (_key(2, VARINT) + _varint(batch_index) + _key(3, VARINT) + _varint(row_start)
-               + (_key(4, VARINT) + b"\x01" if last_chunk else b""))
+               + (_key(4, VARINT) + b"\x01" if last_chunk else b"")
+               + _packed(5, episode_ids) + _packed(6, starts))
     buffer = np.empty(total + len(trailer), np.uint8)
     views = {}
     for name, dtype, shape, header, pos, size in headers:
@@ -253,12 +287,14 @@ def encode_sample_chunk(specs: Mapping[str, tuple[str, tuple[int, ...]]], rows: 
     return buffer.tobytes()
 
 
-_MAX_TRAILER = 2 * (1 + 10) + 2  # batch_index and row_start varints, last_chunk
+# batch_index and row_start varints, last_chunk, and the two packed fields' keys and lengths
+_MAX_TRAILER = 2 * (1 + 10) + 2 + 2 * (1 + 10)
+_MAX_ROW_KEYS = 2 * 10  # per row: its episode id and start, as varints
 
 
 def sample_message_bytes(specs: Mapping[str, tuple[str, tuple[int, ...]]], rows: int) -> int:
     """An upper bound on the size of a SampleSequencesResponse of `rows` rows."""
-    return _chunk_layout(tuple(specs.items()), rows)[1] + _MAX_TRAILER
+    return _chunk_layout(tuple(specs.items()), rows)[1] + _MAX_TRAILER + rows * _MAX_ROW_KEYS
 
 
 def max_rows_per_message(specs: Mapping[str, tuple[str, tuple[int, ...]]], limit: int) -> int:
@@ -270,8 +306,9 @@ def max_rows_per_message(specs: Mapping[str, tuple[str, tuple[int, ...]]], limit
 def _max_rows(items: tuple, limit: int) -> int:
     fixed = _chunk_layout(items, 0)[1] + _MAX_TRAILER
     row = sum(math.prod(shape) * np.dtype(dtype).itemsize for _, (dtype, shape) in items)
-    rows = (limit - fixed) // row if row else 1 << 31
-    while rows > 0 and _chunk_layout(items, rows)[1] + _MAX_TRAILER > limit:  # longer varints
+    row += _MAX_ROW_KEYS
+    rows = (limit - fixed) // row
+    while rows > 0 and _chunk_layout(items, rows)[1] + _MAX_TRAILER + rows * _MAX_ROW_KEYS > limit:
         rows -= 1
     return max(0, rows)
 

@@ -109,7 +109,7 @@ def test_the_first_episode_fixes_the_signature_unless_flags_do(start_server):
      "timeout_seconds"),
     ({"batch_size": 1, "sequence_length": 100_000}, "INVALID_ARGUMENT", "sequence_length"),
     ({"batch_size": 1, "sequence_length": 100, "max_message_bytes": 10_000}, "RESOURCE_EXHAUSTED",
-     "sequence_length"),
+     "--max-message-mb"),
 ])
 def test_bad_sample_requests(seeded_server, request_fields, code, names):
     _, client, stub = seeded_server
@@ -169,7 +169,7 @@ def test_a_sequence_over_the_limit_is_refused_after_waiting_for_the_first_episod
         client.insert([make_episode(10)])
         thread.join(30)
         assert errors and errors[0].code() == grpc.StatusCode.RESOURCE_EXHAUSTED
-        assert "sequence_length" in errors[0].details()
+        assert "--max-message-mb" in errors[0].details()
         assert client.info()["steps_sampled"] == 0
 
 

@@ -224,12 +224,13 @@ def test_many_waiting_samplers_leave_every_other_rpc_served(start_server):
     assert all(len(b) == 1 for b in batches)
 
 
-def test_insert_request_codec_carries_the_insert_id():
-    data = wire.encode_insert_request([wire.encode_episode(make_episode(3), {}, 0.0)], "abc")
+def test_insert_request_codec_carries_the_insert_id_and_table():
+    data = wire.encode_insert_request([wire.encode_episode(make_episode(3), {}, 0.0)], "abc",
+                                      "side")
     parsed = replay_pb2.InsertEpisodesRequest.FromString(data)
-    assert parsed.insert_id == "abc" and len(parsed.episodes) == 1
-    episodes, insert_id = wire.decode_insert_request(parsed.SerializeToString())
-    assert insert_id == "abc" and len(episodes) == 1
+    assert (parsed.insert_id, parsed.table, len(parsed.episodes)) == ("abc", "side", 1)
+    episodes, insert_id, table = wire.decode_insert_request(parsed.SerializeToString())
+    assert (insert_id, table, len(episodes)) == ("abc", "side", 1)
 
 
 def test_before_a_signature_staging_has_an_absolute_bound(start_server):

@@ -13,7 +13,8 @@ def catalog(steps, ret=None, score=None):
     n = len(steps)
     return Catalog(ids=np.arange(n), steps=np.asarray(steps, np.int64),
                    ret=np.zeros(n) if ret is None else np.asarray(ret, float),
-                   score=np.zeros(n) if score is None else np.asarray(score, float))
+                   score=np.zeros(n) if score is None else np.asarray(score, float),
+                   windows=np.asarray(steps, np.int64))
 
 
 def frequencies(rule, cat, seed=0):

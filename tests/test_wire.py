@@ -78,15 +78,29 @@ def test_sample_chunks_round_trip_through_the_library():
         for name, view in out.items():
             view[...] = fields[name]
 
-    data = wire.encode_sample_chunk(specs, 2, fill, batch_index=7, row_start=4, last_chunk=True)
+    data = wire.encode_sample_chunk(specs, 2, fill, batch_index=7, row_start=4, last_chunk=True,
+                                    episode_ids=[300, 2**40], starts=[0, 17])
+    assert len(data) <= wire.sample_message_bytes(specs, 2)
     parsed = replay_pb2.SampleSequencesResponse.FromString(data)
     assert (parsed.batch_index, parsed.row_start, parsed.last_chunk) == (7, 4, True)
+    assert list(parsed.episode_ids) == [300, 2**40] and list(parsed.starts) == [0, 17]
     assert_same_arrays({k: to_array(t, k) for k, t in parsed.fields.items()}, fields)
     library = replay_pb2.SampleSequencesResponse(
-        fields={k: to_tensor(v) for k, v in fields.items()}, batch_index=3).SerializeToString()
-    decoded, batch_index, row_start, last_chunk = wire.decode_sample_response(library)
-    assert (batch_index, row_start, last_chunk) == (3, 0, False)
-    assert_same_arrays(decoded, fields)
+        fields={k: to_tensor(v) for k, v in fields.items()}, batch_index=3,
+        episode_ids=[5, 6], starts=[1, 2]).SerializeToString()
+    decoded = wire.decode_sample_response(library)
+    assert (decoded.batch_index, decoded.row_start, decoded.last_chunk) == (3, 0, False)
+    assert (decoded.episode_ids, decoded.starts) == ([5, 6], [1, 2])
+    assert_same_arrays(decoded.fields, fields)
+
+
+def test_unpacked_row_keys_decode_like_the_library():
+    data = b"".join(wire._key(5, wire.VARINT) + wire._varint(i) for i in (8, 9)) \
+        + wire._key(6, wire.VARINT) + wire._varint(3)
+    decoded = wire.decode_sample_response(data)
+    library = replay_pb2.SampleSequencesResponse.FromString(data)
+    assert decoded.episode_ids == list(library.episode_ids) == [8, 9]
+    assert decoded.starts == list(library.starts) == [3]
 
 
 @pytest.mark.parametrize("data", [b"\x0a\x05ab", b"\x0a", b"\xff" * 11, b"\x0b"])
