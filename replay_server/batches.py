@@ -1,10 +1,12 @@
 """A sampled batch: which rows it holds, read on demand from the episode files."""
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
+from replay_server.errors import ResourceExhausted
 from replay_server.storage import EpisodeLayout, read_rows
 from replay_server.tensors import VALID_FIELD, Signature
 
@@ -13,6 +15,28 @@ def batch_specs(signature: Signature, length: int) -> dict[str, tuple[str, tuple
     """Each sampled field's dtype and [L, ...] shape, `valid` included."""
     specs = {n: (s.dtype, (length, *s.shape)) for n, s in signature.items()}
     return {**specs, VALID_FIELD: ("bool", (length,))}
+
+
+class FileBudget:
+    """The episode files batches in flight may hold open, over every table of a server."""
+
+    def __init__(self, limit: int = 4096):
+        if limit <= 0:
+            raise ValueError(f"max_sample_files: must be > 0, got {limit}")
+        self.limit, self.held = limit, 0
+        self._lock = threading.Lock()
+
+    def take(self, count: int) -> None:
+        with self._lock:
+            if self.held + count > self.limit:
+                raise ResourceExhausted(f"batch_size: batches in flight hold {self.held} episode "
+                                        f"files; {count} more would pass {self.limit} "
+                                        "(--max-sample-files)")
+            self.held += count
+
+    def give_back(self, count: int) -> None:
+        with self._lock:
+            self.held -= count
 
 
 @dataclass

@@ -41,7 +41,8 @@ import numpy as np
 from tqdm import tqdm
 
 from replay_server.admission import ADMISSIONS
-from replay_server.buffer import BufferConfig, ReplayBuffer
+from replay_server.buffer import ReplayBuffer
+from replay_server.config import TableConfig
 from replay_server.client import ReplayClient
 from replay_server.embedding import EpisodeEmbedder
 from replay_server.index import Entry, Index
@@ -523,7 +524,7 @@ def verify_soak(log: SoakLog, data_dir: Path) -> dict:
     """Checks the stored uids against what FIFO must keep: every acknowledged episode while the
     buffer is not full; once it is, every one sent after some stored episode had been
     acknowledged (so committed after it; FIFO evicts in commit order)."""
-    buffer = ReplayBuffer(BufferConfig(capacity_steps=SOAK_CAPACITY, admission="fifo"), data_dir)
+    buffer = ReplayBuffer(TableConfig(capacity_steps=SOAK_CAPACITY, admission="fifo"), data_dir)
     try:
         stored = {e.metadata.get("uid") for e in buffer.index.entries.values()}
         full = buffer.index.num_steps > SOAK_CAPACITY - T

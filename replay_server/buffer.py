@@ -38,7 +38,7 @@ import numpy as np
 
 from replay_server import wire
 from replay_server.admission import ADMISSIONS
-from replay_server.batches import SampledRows, batch_specs
+from replay_server.batches import FileBudget, SampledRows, batch_specs
 from replay_server.config import TableConfig
 from replay_server.errors import (FailedPrecondition, InvalidArgument, ReplayError,
                                   ResourceExhausted, Unavailable, disk_error)
@@ -70,9 +70,11 @@ class Committed:
 
 
 class ReplayBuffer:
-    def __init__(self, config: TableConfig, data_dir: str | Path, name: str = ""):
+    def __init__(self, config: TableConfig, data_dir: str | Path, name: str = "",
+                 files: FileBudget | None = None):
         self.config = config
         self.name = name
+        self.files = files or FileBudget()  # shared by a server's tables
         self.dir = DataDir(data_dir)
         self._check_persistent_config()
         self.lock = threading.Lock()
@@ -92,7 +94,6 @@ class ReplayBuffer:
         self.on_change: list[Callable[[], None]] = []  # after commits (wakes waiting samplers)
         self.on_failed: list[Callable[[str], None]] = []
         self.staged_bytes = 0  # over every open stream, under self.lock
-        self.open_files = 0  # held by batches in flight, under self.lock
         self._draw_cache: dict[int, tuple[tuple, Catalog, Callable]] = {}  # by window rule
         self._journal_seq = self._restore()
         self._durable_id = self.counters["next_id"]  # sampling sees ids below: journaled ones
@@ -465,26 +466,21 @@ class ReplayBuffer:
 
     def _open_episodes(self, ids: np.ndarray) -> list[int]:
         """Opened under the lock: an eviction may unlink a file later, an open fd still reads."""
-        if self.open_files + len(ids) > self.config.max_sample_files:
-            raise ResourceExhausted(f"batch_size: batches in flight hold {self.open_files} "
-                                    f"episode files; {len(ids)} more would pass "
-                                    f"{self.config.max_sample_files} (--max-sample-files)")
+        self.files.take(len(ids))
         fds = []
         try:
             for episode_id in ids:
                 fds.append(os.open(self.dir.episode_path(int(episode_id)), os.O_RDONLY))
         except OSError as e:
-            for fd in fds:
-                os.close(fd)
+            self._close_episodes(fds)
+            self.files.give_back(len(ids) - len(fds))
             raise disk_error("sample: opening episode files", e) from e
-        self.open_files += len(fds)
         return fds
 
     def _close_episodes(self, fds: list[int]) -> None:
         for fd in fds:
             os.close(fd)
-        with self.lock:
-            self.open_files -= len(fds)
+        self.files.give_back(len(fds))
 
     def _check_fits(self, batch_size: int, length: int, message_bytes: int) -> None:
         specs = batch_specs(self.signature, length)

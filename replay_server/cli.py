@@ -7,12 +7,14 @@ import os
 import resource
 import select
 import signal
+import socket
 import sys
 import threading
 import time
 from pathlib import Path
 
 from replay_server.admission import ADMISSIONS
+from replay_server.batches import FileBudget
 from replay_server.buffer import ReplayBuffer
 from replay_server.config import (MAX_TABLES, load_tables_file, parse_table_flag, table_config,
                                   table_dir)
@@ -34,11 +36,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--capacity-steps", required=True, type=int,
                    help="the default table's capacity, in rows (an episode of n transitions "
                    "is n + 1 rows)")
-    p.add_argument("--admission", default="fifo", choices=sorted(ADMISSIONS))
-    p.add_argument("--sampling", default="uniform", choices=sorted(SAMPLINGS))
-    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--admission", default="fifo", choices=sorted(ADMISSIONS),
+                   help="which episodes stay when the table is full")
+    p.add_argument("--sampling", default="uniform", choices=sorted(SAMPLINGS),
+                   help="which episodes sampled sequences come from")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on")
     p.add_argument("--port", type=int, default=50051, help="0 picks a free port (printed)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seeds admission and sampling")
     p.add_argument("--recent-fraction", type=float, default=0.5,
                    help="recent sampling: share of draws from the triangular distribution")
     p.add_argument("--reward-temperature", type=float, default=1.0, help="reward sampling")
@@ -73,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-batch-mb", type=float, default=1024.0,
                    help="largest batch (batch_size x sequence bytes), in MiB")
     p.add_argument("--max-sample-files", type=int, default=4096,
-                   help="episode files open at once for batches in flight")
+                   help="episode files open at once for batches in flight, over all tables")
     p.add_argument("--max-metadata-keys", type=int, default=32, help="metadata keys per episode")
     p.add_argument("--max-metadata-bytes", type=int, default=4096,
                    help="metadata bytes (keys and values) per episode")
@@ -93,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop (draining as on SIGTERM) when the process that started it exits")
     p.add_argument("--status-interval", type=float, default=60.0, help="seconds between status lines")
     p.add_argument("--log-level", default="INFO", type=str.upper,
-                   choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="log to stderr from this level")
     return p
 
 
@@ -132,9 +136,11 @@ def main(argv: list[str] | None = None) -> None:
         token = _auth_token(args)
         tls = [path.read_bytes() for path in (args.tls_cert, args.tls_key)] if args.tls_cert else [None, None]
         configs = _table_configs(args)
-        _raise_open_files_limit(sum(c.max_sample_files for c in configs.values()))
+        _check_port_free(args.host, args.port)
+        _raise_open_files_limit(args.max_sample_files)
+        files = FileBudget(args.max_sample_files)
         for name, config in configs.items():
-            tables[name] = ReplayBuffer(config, table_dir(args.data_dir, name), name)
+            tables[name] = ReplayBuffer(config, table_dir(args.data_dir, name), name, files)
         server = ReplayServer(tables, ServerOptions(
             host=args.host, port=args.port, max_message_bytes=int(args.max_message_mb * 2**20),
             workers=args.workers, max_concurrent_rpcs=args.max_concurrent_rpcs,
@@ -173,7 +179,6 @@ def _table_configs(args) -> dict:
         max_batch_bytes=int(args.max_batch_mb * 2**20),
         max_metadata_keys=args.max_metadata_keys, max_metadata_bytes=args.max_metadata_bytes,
         stage_factor=args.stage_factor, dedup_window=args.dedup_window,
-        max_sample_files=args.max_sample_files,
         max_staged_bytes=int(args.max_staged_mb * 2**20),
         signature=dict(parse_field_spec(s) for s in args.field) or None)
     named = [parse_table_flag(text) for text in args.table]
@@ -187,6 +192,21 @@ def _table_configs(args) -> dict:
     if len(configs) > MAX_TABLES:
         raise ValueError(f"table: {len(configs)} tables, at most {MAX_TABLES}")
     return configs
+
+
+def _check_port_free(host: str, port: int) -> None:
+    """Binds the address once before gRPC does: gRPC's own refusal also prints a C-level log
+    line, and the promise is one line."""
+    if port == 0:
+        return
+    try:
+        family, kind, proto, _, address = socket.getaddrinfo(host.strip("[]"), port,
+                                                              type=socket.SOCK_STREAM)[0]
+        with socket.socket(family, kind, proto) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            probe.bind(address)
+    except OSError as e:
+        raise ValueError(f"port: cannot bind {host}:{port} ({e.strerror or e})") from None
 
 
 def _close_quietly(tables: dict) -> None:

@@ -52,7 +52,6 @@ class TableConfig:
     max_metadata_bytes: int = 4096
     stage_factor: float = 2.0  # a stream stages <= factor x capacity bytes + one episode
     dedup_window: int = 10_000  # insert ids remembered for exactly-once retries
-    max_sample_files: int = 4096  # episode files open at once for batches in flight
     max_staged_bytes: int = 4 << 30  # all open insert streams together, whatever the signature
     signature: Signature | None = field(default=None, compare=False)
 
@@ -72,7 +71,6 @@ class TableConfig:
             "max_metadata_bytes": self.max_metadata_bytes >= 0,
             "stage_factor": self.stage_factor > 0,
             "dedup_window": self.dedup_window >= 0,
-            "max_sample_files": self.max_sample_files > 0,
             "max_staged_bytes": self.max_staged_bytes > 0,
         }
         for name, ok in checks.items():

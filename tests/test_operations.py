@@ -2,6 +2,7 @@
 
 import ctypes
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -48,7 +49,39 @@ def run_cli(*args, timeout=60):
 def test_bad_flags_get_one_clear_message(tmp_path, args, names):
     result = run_cli("--port", "0", "--data-dir", str(tmp_path / "d"), *args)
     assert result.returncode == 2
-    assert names in result.stderr and "Traceback" not in result.stderr, result.stderr
+    assert one_line(result.stderr) and names in result.stderr, result.stderr
+
+
+def one_line(stderr: str) -> bool:
+    """The README's promise: one line naming the problem, no usage, no traceback."""
+    lines = stderr.strip().splitlines()
+    return len(lines) == 1 and lines[0].startswith("replay-server: error: ") \
+        and "usage:" not in stderr
+
+
+def test_help_shows_every_default():
+    help_text = run_cli("--help").stdout
+    for flag, default in (("--port", "50051"), ("--max-sample-rows", "4096"),
+                          ("--stall-seconds", "60.0"), ("--admission", "fifo")):
+        entry = re.search(rf"^  {flag}\b.*?(?=^  -)", help_text, re.M | re.S)[0]
+        assert f"(default: {default})" in " ".join(entry.split()), entry
+    assert "--stop-with-parent" in help_text and "--table" in help_text
+
+
+def test_rejected_requests_are_logged_at_most_once_per_status_interval(start_server):
+    server = start_server(capacity=100)
+    with server.client(retries=0) as client:
+        for _ in range(50):
+            with pytest.raises(grpc.RpcError):
+                client.insert([{"valid": np.zeros(3, bool)}])
+        with pytest.raises(grpc.RpcError):
+            client.info(table="nope")
+    assert server.stop() == 0
+    log = server.proc.stderr.read()
+    refused = [line for line in log.splitlines() if "refused" in line]
+    assert len(refused) == 2, refused  # one INVALID_ARGUMENT line (49 more counted later), one NOT_FOUND
+    assert "INVALID_ARGUMENT" in refused[0] and "episodes[0]" in refused[0]
+    assert "NOT_FOUND" in refused[1] and "table" in refused[1]
 
 
 def test_a_data_dir_refuses_settings_it_was_not_created_with(tmp_path, start_server):
@@ -57,15 +90,17 @@ def test_a_data_dir_refuses_settings_it_was_not_created_with(tmp_path, start_ser
     result = run_cli("--port", "0", "--data-dir", str(server.data_dir), "--capacity-steps", "500",
                      "--admission", "fifo")
     assert result.returncode == 2 and "--admission" in result.stderr and "reservoir" in result.stderr
+    assert one_line(result.stderr), result.stderr
 
 
 def test_a_busy_port_or_data_dir_is_refused_by_name(start_server, tmp_path):
     server = start_server(capacity=100)
     port = server.address.rsplit(":", 1)[1]
     result = run_cli("--port", port, "--data-dir", str(tmp_path / "other"), "--capacity-steps", "100")
-    assert result.returncode == 2 and "--port" in result.stderr, result.stderr
+    assert result.returncode == 2 and "--port" in result.stderr and one_line(result.stderr), result.stderr
     result = run_cli("--port", "0", "--data-dir", str(server.data_dir), "--capacity-steps", "100")
     assert result.returncode == 2 and "--data-dir" in result.stderr and "in use" in result.stderr
+    assert one_line(result.stderr), result.stderr
 
 
 def test_cdreamer_runs_the_server_and_stubs_are_current(tmp_path):
