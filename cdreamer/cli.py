@@ -18,7 +18,7 @@ COMMANDS = {
 # `pip install continual-dreamer` has the replay server's dependencies alone.
 AGENT_MODULES = {
     "torch": "torch", "ray": "ray", "gymnasium": "gymnasium", "minigrid": "minigrid",
-    "minihack": "minihack", "nle": "nle", "yaml": "pyyaml", "tqdm": "tqdm",
+    "minihack": "minihack", "nle": "nle", "yaml": "pyyaml",
     "tensorboard": "tensorboard", "matplotlib": "matplotlib", "PIL": "pillow",
     "rliable": "rliable", "pkg_resources": "setuptools<80",
 }

@@ -39,7 +39,7 @@ PIP_TIMEOUT = 600
 
 def test_dependencies_split_as_documented():
     assert SERVER_DEPS == {"numpy", "grpcio", "grpcio-health-checking", "grpcio-reflection",
-                           "protobuf"}
+                           "protobuf", "tqdm"}
     assert HEAVY <= AGENT_DEPS and not SERVER_DEPS & AGENT_DEPS
     scripts = PROJECT["project"]["scripts"]
     assert scripts == {"cdreamer": "cdreamer.cli:main", "replay-server": "replay_server.cli:main"}
