@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from replay_server.errors import ResourceExhausted
-from replay_server.storage import EpisodeLayout, read_rows
+from replay_server.storage import episode_layout, read_rows
 from replay_server.tensors import VALID_FIELD, Signature
 
 
@@ -17,26 +17,45 @@ def batch_specs(signature: Signature, length: int) -> dict[str, tuple[str, tuple
     return {**specs, VALID_FIELD: ("bool", (length,))}
 
 
-class FileBudget:
-    """The episode files batches in flight may hold open, over every table of a server."""
+class Budget:
+    """A count shared by every table of a server (open episode files, cached bytes)."""
 
-    def __init__(self, limit: int = 4096):
-        if limit <= 0:
-            raise ValueError(f"max_sample_files: must be > 0, got {limit}")
-        self.limit, self.held = limit, 0
+    def __init__(self, limit: int, flag: str):
+        if limit < 0:
+            raise ValueError(f"{flag.lstrip('-').replace('-', '_')}: must be >= 0, got {limit}")
+        self.limit, self.held, self.flag = limit, 0, flag
         self._lock = threading.Lock()
 
-    def take(self, count: int) -> None:
+    def try_take(self, count: int) -> bool:
         with self._lock:
             if self.held + count > self.limit:
-                raise ResourceExhausted(f"batch_size: batches in flight hold {self.held} episode "
-                                        f"files; {count} more would pass {self.limit} "
-                                        "(--max-sample-files)")
+                return False
             self.held += count
+            return True
 
     def give_back(self, count: int) -> None:
         with self._lock:
             self.held -= count
+
+
+class FileBudget(Budget):
+    """The episode files batches in flight may hold open."""
+
+    def __init__(self, limit: int = 4096):
+        if limit <= 0:
+            raise ValueError(f"max_sample_files: must be > 0, got {limit}")
+        super().__init__(limit, "--max-sample-files")
+
+    def take(self, count: int) -> None:
+        if not self.try_take(count):
+            raise ResourceExhausted(f"batch_size: batches in flight hold {self.held} episode "
+                                    f"files; {count} more would pass {self.limit} "
+                                    "(--max-sample-files)")
+
+
+def cache_budget(megabytes: float = 256.0) -> Budget:
+    """Bytes of stored episodes also held in memory, so sampling them reads no file."""
+    return Budget(int(megabytes * 2**20), "--cache-mb")
 
 
 @dataclass
@@ -46,8 +65,8 @@ class SampledRows:
     signature: Signature
     length: int
     ids: list[int]  # per row: the episode's id
-    fds: list[int]  # per row (rows of one episode share an fd)
-    layouts: list[EpisodeLayout]
+    # per row: an fd (rows of one episode share it) or the episode's arrays held in memory
+    sources: list[int | dict[str, np.ndarray]]
     starts: list[int]
     steps: list[int]
     release: Callable[[], None]
@@ -60,9 +79,14 @@ class SampledRows:
         valid = out[VALID_FIELD]
         for i in range(len(valid)):
             row = first + i
-            n = min(self.length, self.steps[row] - self.starts[row])
-            read_rows(self.fds[row], self.layouts[row], self.starts[row],
-                      {name: out[name][i, :n] for name in self.signature})
+            start, source = self.starts[row], self.sources[row]
+            n = min(self.length, self.steps[row] - start)
+            if isinstance(source, dict):
+                for name in self.signature:
+                    out[name][i, :n] = source[name][start:start + n]
+            else:
+                read_rows(source, episode_layout(self.signature, self.steps[row]), start,
+                          {name: out[name][i, :n] for name in self.signature})
             if n < self.length:
                 for name in self.signature:
                     out[name][i, n:] = 0
@@ -71,12 +95,12 @@ class SampledRows:
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The whole batch as new arrays [B, L, ...]."""
-        out = {n: np.empty((len(self.fds), *shape), dtype) for n, (dtype, shape) in self.specs().items()}
+        out = {n: np.empty((len(self.ids), *shape), dtype) for n, (dtype, shape) in self.specs().items()}
         self.read(0, out)
         return out
 
     def close(self) -> None:
         """Closes the batch's files (idempotent)."""
-        if self.fds:
-            self.fds = []
+        if self.sources:
+            self.sources = []
             self.release()

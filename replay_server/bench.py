@@ -726,10 +726,15 @@ def main(argv: list[str] | None = None) -> None:
         report = run(args.quick)
         text = render(report)
         args.out = args.out or Path("docs/bench/replay_server.json")
+    publish(text, report, args.out)
+
+
+def publish(text: str, report: dict, out: Path) -> None:
+    """Prints the tables and writes the report's JSON."""
     print(text)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"\nwrote {args.out}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"\nwrote {out}")
 
 
 if __name__ == "__main__":

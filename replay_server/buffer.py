@@ -38,17 +38,17 @@ import numpy as np
 
 from replay_server import wire
 from replay_server.admission import ADMISSIONS
-from replay_server.batches import FileBudget, SampledRows, batch_specs
+from replay_server.batches import Budget, FileBudget, SampledRows, batch_specs, cache_budget
 from replay_server.config import TableConfig
 from replay_server.errors import (FailedPrecondition, InvalidArgument, ReplayError,
                                   ResourceExhausted, Unavailable, disk_error)
 from replay_server.index import Entry, Index
 from replay_server.rate_limiter import RateLimiter
 from replay_server.sampling import Catalog, start_positions
-from replay_server.staging import InsertStream, StagedEpisode, episode_layout
+from replay_server.staging import InsertStream, StagedEpisode
 from replay_server.storage import (DataDir, EpisodeLayout, Journal, JournalBroken, episode_file_ok,
-                                   fsync_dir, remove_quietly, signature_from_json,
-                                   signature_json, write_json_atomic)
+                                   episode_layout, fsync_dir, read_rows, remove_quietly,
+                                   signature_from_json, signature_json, write_json_atomic)
 from replay_server.tensors import Signature
 
 log = logging.getLogger("replay_server")
@@ -71,10 +71,14 @@ class Committed:
 
 class ReplayBuffer:
     def __init__(self, config: TableConfig, data_dir: str | Path, name: str = "",
-                 files: FileBudget | None = None):
+                 files: FileBudget | None = None, cache: Budget | None = None):
         self.config = config
         self.name = name
-        self.files = files or FileBudget()  # shared by a server's tables
+        self.files = files or FileBudget()  # both budgets are shared by a server's tables
+        self.cache = cache or cache_budget()
+        # Episodes also held in memory (id -> arrays, bytes), under self.lock: sampling reads
+        # them without opening a file, which for small episodes is most of a batch's cost.
+        self.cached: dict[int, tuple[dict[str, np.ndarray], int]] = {}
         self.dir = DataDir(data_dir)
         self._check_persistent_config()
         self.lock = threading.Lock()
@@ -122,6 +126,7 @@ class ReplayBuffer:
                 self.index.remove(entry.id)
         self.admission.rebuild(self.index)  # after the drops: a dropped id must not be a victim
         self.dir.drop_unreferenced(set(self.index.entries))
+        self._load_cache()
         if snapshot or records:
             log.info("restored %d episodes (%d steps) from %s", len(self.index),
                      self.index.num_steps, self.dir.root)
@@ -153,6 +158,25 @@ class ReplayBuffer:
             self.admission.load_state(record["admission"])
         for insert_id, received, admitted, *first_id in record.get("inserts", []):
             self._remember(insert_id, received, admitted, *first_id)
+
+    def _load_cache(self) -> None:
+        """Reads stored episodes into memory, newest first, while the cache budget allows."""
+        for entry in reversed(self.index.entries.values()):
+            layout = self._layout(entry.steps)
+            if not self.cache.try_take(layout.size):
+                return
+            arrays = {n: np.empty((entry.steps, *s.shape), s.dtype) for n, s in self.signature.items()}
+            try:
+                fd = os.open(self.dir.episode_file(entry.id), os.O_RDONLY)
+                try:
+                    read_rows(fd, layout, 0, arrays)
+                finally:
+                    os.close(fd)
+            except OSError as e:  # sampling reads it from the file, and reports the error
+                log.warning("episode %d: not cached (%s)", entry.id, e)
+                self.cache.give_back(layout.size)
+                continue
+            self.cached[entry.id] = (arrays, layout.size)
 
     def _remember(self, insert_id: str, received: int, admitted: int, first_id: int = -1) -> None:
         self.inserts[insert_id] = (received, admitted, first_id)
@@ -237,6 +261,10 @@ class ReplayBuffer:
                 self._durable_id = self.counters["next_id"]
                 if stream.insert_id:
                     self._remember(stream.insert_id, len(stream.staged), len(kept), first_id)
+                for item in stream.staged:
+                    if (item.arrays is not None and item.entry.id in self.index.entries
+                            and self.cache.try_take(item.nbytes)):
+                        self.cached[item.entry.id] = (item.arrays, item.nbytes)
             self._delete(evicted)
         self._changed()
         self._snapshot_if_due()
@@ -245,6 +273,9 @@ class ReplayBuffer:
 
     def _delete(self, episode_ids) -> None:
         """Removes the files of episodes journaled as gone (one left over is deleted on start)."""
+        with self.lock:
+            released = [self.cached.pop(i, (None, 0))[1] for i in episode_ids]
+        self.cache.give_back(sum(released))
         for episode_id in episode_ids:
             remove_quietly(self.dir.episode_path(episode_id))
 
@@ -442,7 +473,7 @@ class ReplayBuffer:
                 positions = draw(rng, batch_size)
                 ids, steps = catalog.ids[positions], catalog.steps[positions]
                 files, rows_file = np.unique(ids, return_inverse=True)
-                fds = self._open_episodes(files)
+                sources, fds = self._sources(files)
                 undo = self._undo_point() if consumes else None
                 self.counters.update(steps_sampled=batch_size * length, batches_sampled=1)
                 if consumes:
@@ -450,10 +481,17 @@ class ReplayBuffer:
             if consumes:
                 self._hand_out(ids.tolist(), undo, fds)
         starts = np.zeros_like(steps) if consumes else start_positions(rng, steps, length, inside)
-        layouts = [self._layout(int(n)) for n in steps]
-        return SampledRows(self.signature, length, ids.tolist(), [fds[i] for i in rows_file],
-                           layouts, starts.tolist(), steps.tolist(),
+        return SampledRows(self.signature, length, ids.tolist(), [sources[i] for i in rows_file],
+                           starts.tolist(), steps.tolist(),
                            functools.partial(self._close_episodes, fds))
+
+    def _sources(self, ids: np.ndarray) -> tuple[list, list[int]]:
+        """Per episode its arrays, if cached, else an open fd; and the fds (under self.lock)."""
+        sources = [self.cached.get(int(i), (None,))[0] for i in ids]
+        missing = [int(i) for i, source in zip(ids, sources) if source is None]
+        fds = iter(self._open_episodes(missing))
+        opened = [source if source is not None else next(fds) for source in sources]
+        return opened, [s for s in opened if isinstance(s, int)]
 
     def _hand_out(self, ids: list[int], undo: tuple, fds: list[int]) -> None:
         """Journals that a queue handed these episodes out (under commit_lock)."""
@@ -464,13 +502,13 @@ class ReplayBuffer:
             raise
         self._delete(ids)
 
-    def _open_episodes(self, ids: np.ndarray) -> list[int]:
+    def _open_episodes(self, ids: list[int]) -> list[int]:
         """Opened under the lock: an eviction may unlink a file later, an open fd still reads."""
         self.files.take(len(ids))
         fds = []
         try:
             for episode_id in ids:
-                fds.append(os.open(self.dir.episode_path(int(episode_id)), os.O_RDONLY))
+                fds.append(os.open(self.dir.episode_file(episode_id), os.O_RDONLY))
         except OSError as e:
             self._close_episodes(fds)
             self.files.give_back(len(ids) - len(fds))
@@ -621,3 +659,6 @@ class ReplayBuffer:
             self.checkpoint()
         finally:
             self.journal.close()
+            with self.lock:
+                self.cache.give_back(sum(nbytes for _, nbytes in self.cached.values()))
+                self.cached.clear()

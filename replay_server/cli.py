@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from replay_server.admission import ADMISSIONS
-from replay_server.batches import FileBudget
+from replay_server.batches import FileBudget, cache_budget
 from replay_server.buffer import ReplayBuffer
 from replay_server.config import (MAX_TABLES, load_tables_file, parse_table_flag, table_config,
                                   table_dir)
@@ -78,6 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="largest batch (batch_size x sequence bytes), in MiB")
     p.add_argument("--max-sample-files", type=int, default=4096,
                    help="episode files open at once for batches in flight, over all tables")
+    p.add_argument("--cache-mb", type=float, default=256.0,
+                   help="stored episodes also held in memory, newest first, over all tables: "
+                   "sampling reads them without opening files (0: none)")
     p.add_argument("--max-metadata-keys", type=int, default=32, help="metadata keys per episode")
     p.add_argument("--max-metadata-bytes", type=int, default=4096,
                    help="metadata bytes (keys and values) per episode")
@@ -138,9 +141,9 @@ def main(argv: list[str] | None = None) -> None:
         configs = _table_configs(args)
         _check_port_free(args.host, args.port)
         _raise_open_files_limit(args.max_sample_files)
-        files = FileBudget(args.max_sample_files)
+        files, cache = FileBudget(args.max_sample_files), cache_budget(args.cache_mb)
         for name, config in configs.items():
-            tables[name] = ReplayBuffer(config, table_dir(args.data_dir, name), name, files)
+            tables[name] = ReplayBuffer(config, table_dir(args.data_dir, name), name, files, cache)
         server = ReplayServer(tables, ServerOptions(
             host=args.host, port=args.port, max_message_bytes=int(args.max_message_mb * 2**20),
             workers=args.workers, max_concurrent_rpcs=args.max_concurrent_rpcs,

@@ -273,40 +273,35 @@ class ReplayServicer:
         return replay_pb2.GetInfoResponse(signature=signature, limits=limits, table=request.table,
                                           tables=sorted(self.tables), **info)
 
-    async def Checkpoint(self, data, context):
+    async def _table_work(self, data: bytes, context, request_class, work):
+        """Parses a request naming a table and runs work(table, request) in the insert pool
+        (these calls write the table's journal)."""
         try:
-            request = _parse(replay_pb2.CheckpointRequest, data)
-            path = await self._insert_work(self._table(request.table).checkpoint)
+            request = _parse(request_class, data)
+            return await self._insert_work(work, self._table(request.table), request)
         except Exception as e:
             await self._abort(context, e)
+
+    async def Checkpoint(self, data, context):
+        path = await self._table_work(data, context, replay_pb2.CheckpointRequest,
+                                      lambda table, _: table.checkpoint())
         return replay_pb2.CheckpointResponse(path=str(path))
 
     async def UpdatePriorities(self, data, context):
-        try:
-            request = _parse(replay_pb2.UpdatePrioritiesRequest, data)
-            table = self._table(request.table)
-            updated, missing = await self._insert_work(
-                table.update_priorities, list(request.episode_ids), list(request.scores))
-        except Exception as e:
-            await self._abort(context, e)
+        updated, missing = await self._table_work(
+            data, context, replay_pb2.UpdatePrioritiesRequest,
+            lambda table, r: table.update_priorities(list(r.episode_ids), list(r.scores)))
         return replay_pb2.UpdatePrioritiesResponse(updated=updated, missing=missing)
 
     async def RemoveEpisodes(self, data, context):
-        try:
-            request = _parse(replay_pb2.RemoveEpisodesRequest, data)
-            table = self._table(request.table)
-            removed, missing = await self._insert_work(table.remove_episodes,
-                                                       list(request.episode_ids))
-        except Exception as e:
-            await self._abort(context, e)
+        removed, missing = await self._table_work(
+            data, context, replay_pb2.RemoveEpisodesRequest,
+            lambda table, r: table.remove_episodes(list(r.episode_ids)))
         return replay_pb2.RemoveEpisodesResponse(removed=removed, missing=missing)
 
     async def ResetTable(self, data, context):
-        try:
-            request = _parse(replay_pb2.ResetTableRequest, data)
-            removed = await self._insert_work(self._table(request.table).reset)
-        except Exception as e:
-            await self._abort(context, e)
+        removed = await self._table_work(data, context, replay_pb2.ResetTableRequest,
+                                         lambda table, _: table.reset())
         return replay_pb2.ResetTableResponse(episodes_removed=removed)
 
     def shutdown_pools(self) -> None:

@@ -17,7 +17,7 @@ import numpy as np
 from replay_server.embedding import EpisodeEmbedder
 from replay_server.errors import InvalidArgument, ResourceExhausted, Unavailable, disk_error
 from replay_server.index import Entry
-from replay_server.storage import EpisodeLayout, remove_quietly, write_episode
+from replay_server.storage import episode_layout, remove_quietly, write_episode
 from replay_server.tensors import Signature, check_episode, check_metadata, signature_of
 
 if TYPE_CHECKING:
@@ -32,6 +32,7 @@ class StagedEpisode:
     path: Path
     entry: Entry  # id assigned at commit
     nbytes: int
+    arrays: dict[str, np.ndarray] | None  # a copy for the buffer's cache, while it has room
 
 
 class InsertStream:
@@ -93,7 +94,9 @@ class InsertStream:
                 self.buffer.release_staging(layout.size)
                 raise disk_error(f"{where}: staging", e) from e
             self.signature = signature
-            self.staged.append(StagedEpisode(path, entry, layout.size))
+            arrays = {name: np.array(a) for name, a in fields.items()} \
+                if self.buffer.cache.held + layout.size <= self.buffer.cache.limit else None
+            self.staged.append(StagedEpisode(path, entry, layout.size, arrays))
             self.staged_bytes += layout.size
 
     def _check_fields_read(self, signature: Signature) -> None:
@@ -141,15 +144,6 @@ def _episode_return(reward: np.ndarray, reward_field: str, where: str) -> float:
         raise InvalidArgument(f"{where}.fields['{reward_field}']: the episode's return "
                               f"is {ret} (a sum beyond float64)")
     return ret
-
-
-@functools.lru_cache(maxsize=4096)
-def _layout(signature_items: tuple, steps: int) -> EpisodeLayout:
-    return EpisodeLayout(dict(signature_items), steps)
-
-
-def episode_layout(signature: Signature, steps: int) -> EpisodeLayout:
-    return _layout(tuple(signature.items()), steps)
 
 
 @functools.lru_cache(maxsize=8)

@@ -14,6 +14,7 @@ deletion a crash interrupted) is deleted when the dir is opened, never loaded.
 """
 
 import errno
+import functools
 import fcntl
 import json
 import logging
@@ -109,6 +110,15 @@ def remove_quietly(path: Path) -> bool:
     except OSError as e:
         log.warning("could not remove %s (%s); it is deleted on the next start", path, e)
         return False
+
+
+@functools.lru_cache(maxsize=4096)
+def _layout(signature_items: tuple, steps: int) -> EpisodeLayout:
+    return EpisodeLayout(dict(signature_items), steps)
+
+
+def episode_layout(signature: Signature, steps: int) -> EpisodeLayout:
+    return _layout(tuple(signature.items()), steps)
 
 
 def episode_file_ok(path: Path, layout: EpisodeLayout) -> bool:
@@ -255,6 +265,7 @@ class DataDir:
     def __init__(self, root: Path):
         self.root = Path(root)
         self.episodes = self.root / "episodes"
+        self._episodes = str(self.episodes)
         self.incoming = self.root / "incoming"
         self.config_path = self.root / "config.json"
         self.snapshot_path = self.root / "snapshot.json"
@@ -270,6 +281,10 @@ class DataDir:
 
     def episode_path(self, episode_id: int) -> Path:
         return self.episodes / f"{episode_id:012d}.ep"
+
+    def episode_file(self, episode_id: int) -> str:
+        """episode_path as a string, without pathlib's cost (sampling opens many per batch)."""
+        return f"{self._episodes}/{episode_id:012d}.ep"
 
     def journal_path(self, seq: int) -> Path:
         return self.root / f"journal-{seq:06d}.log"

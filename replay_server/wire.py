@@ -264,8 +264,17 @@ def encode_insert_request(episodes: list[list], insert_id: str = "", table: str 
 
 
 def _packed(field: int, values: list[int]) -> bytes:
-    data = b"".join(_varint(v) for v in values)
-    return _length_prefixed(field, len(data)) + data if data else b""
+    """A packed repeated int64 field, its varints computed for all values at once."""
+    if not values:
+        return b""
+    v = np.asarray(values, np.int64).view(np.uint64)[:, None]
+    groups = (v >> (7 * np.arange(10, dtype=np.uint64))) & np.uint64(0x7F)  # [N, 10]
+    nonzero = groups != 0
+    count = np.where(nonzero.any(1), 10 - np.argmax(nonzero[:, ::-1], 1), 1)  # bytes per value
+    keep = np.arange(10) < count[:, None]
+    more = np.arange(10) < (count - 1)[:, None]  # the continuation bit on all but the last
+    data = (groups.astype(np.uint8) | (more * 0x80).astype(np.uint8))[keep].tobytes()
+    return _length_prefixed(field, len(data)) + data
 
 
 def encode_sample_chunk(specs: Mapping[str, tuple[str, tuple[int, ...]]], rows: int,

@@ -50,7 +50,7 @@ def episode_message(fields, metadata=None, score=0.0):
 
 @pytest.fixture
 def seeded(start_server):
-    server = start_server("--max-sample-files", "64", capacity=5_000)
+    server = start_server("--max-sample-files", "64", "--cache-mb", "0", capacity=5_000)  # files, not memory
     client = server.client()
     client.insert([make_episode(20, np.random.default_rng(i), tag=i) for i in range(100)])
     stub = stub_for(server)

@@ -94,6 +94,12 @@ def test_sample_chunks_round_trip_through_the_library():
     assert_same_arrays(decoded.fields, fields)
 
 
+def test_packed_row_keys_encode_like_the_library():
+    values = [0, 1, 127, 128, 300, 16383, 16384, 2**35, 2**63 - 1, -1, -300]
+    ours = wire._packed(5, values)
+    assert ours == replay_pb2.SampleSequencesResponse(episode_ids=values).SerializeToString()
+
+
 def test_unpacked_row_keys_decode_like_the_library():
     data = b"".join(wire._key(5, wire.VARINT) + wire._varint(i) for i in (8, 9)) \
         + wire._key(6, wire.VARINT) + wire._varint(3)
