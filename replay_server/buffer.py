@@ -69,6 +69,19 @@ class Committed:
     ids: range
 
 
+def check_stored_config(config: TableConfig, root: Path, name: str = "") -> None:
+    """Refuses settings other than those the table's data dir was created with."""
+    path = Path(root) / "config.json"
+    if not path.exists():
+        return
+    stored = json.loads(path.read_text())
+    for key in PERSISTENT:
+        if stored[key] != getattr(config, key):
+            where = f"table {name!r}: " if name else ""
+            raise ValueError(f"{where}{key}: {getattr(config, key)!r} does not match "
+                             f"{stored[key]!r}, which the data dir {root} was created with")
+
+
 class ReplayBuffer:
     def __init__(self, config: TableConfig, data_dir: str | Path, name: str = "",
                  files: FileBudget | None = None, cache: Budget | None = None):
@@ -106,15 +119,9 @@ class ReplayBuffer:
     # ----- start-up
 
     def _check_persistent_config(self) -> None:
-        mine = {k: getattr(self.config, k) for k in PERSISTENT}
-        if self.dir.config_path.exists():
-            stored = json.loads(self.dir.config_path.read_text())
-            for key, value in mine.items():
-                if stored[key] != value:
-                    raise ValueError(f"{key}: {value!r} does not match {stored[key]!r}, which the "
-                                     f"data dir {self.dir.root} was created with")
-        else:
-            write_json_atomic(self.dir.config_path, mine)
+        check_stored_config(self.config, self.dir.root, self.name)
+        if not self.dir.config_path.exists():
+            write_json_atomic(self.dir.config_path, {k: getattr(self.config, k) for k in PERSISTENT})
 
     def _restore(self) -> int:
         snapshot, records, seq = self.dir.load()
@@ -127,9 +134,6 @@ class ReplayBuffer:
         self.admission.rebuild(self.index)  # after the drops: a dropped id must not be a victim
         self.dir.drop_unreferenced(set(self.index.entries))
         self._load_cache()
-        if snapshot or records:
-            log.info("restored %d episodes (%d steps) from %s", len(self.index),
-                     self.index.num_steps, self.dir.root)
         return seq
 
     def _apply(self, record: dict) -> None:
@@ -432,10 +436,16 @@ class ReplayBuffer:
             raise InvalidArgument(f"sequence_length: must be in [1, {self.config.capacity_steps}] "
                                   f"(the capacity in steps), got {length}")
 
-    def blocked_reason(self) -> str | None:
-        """Why the rate limiter holds sampling back now, or None."""
+    def waiting_reason(self, batch_size: int, length: int, inside: bool) -> str:
+        """Why `sample` returned None (for the error when the wait times out)."""
         with self.lock:
-            return self._blocked_reason()
+            if reason := self._blocked_reason():
+                return f"rate limiter: {reason}"
+            if self.selector.consumes:
+                return f"the queue holds fewer than {batch_size} episodes"
+            if inside and not len(self._draw(length)[0].ids):
+                return f"no stored episode has {length} steps (WINDOWS_INSIDE)"
+            return "every stored episode is in a commit still being journaled"
 
     def _blocked_reason(self) -> str | None:
         return self.limiter.blocked_reason(self.index.num_steps, self.counters["steps_received"],
@@ -496,7 +506,7 @@ class ReplayBuffer:
     def _hand_out(self, ids: list[int], undo: tuple, fds: list[int]) -> None:
         """Journals that a queue handed these episodes out (under commit_lock)."""
         try:
-            self._append_or_roll_back({"removed": ids}, undo)
+            self._append_or_roll_back({"removed": ids, "counters": dict(self.counters)}, undo)
         except ReplayError:
             self._close_episodes(fds)
             raise

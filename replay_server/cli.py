@@ -15,7 +15,7 @@ from pathlib import Path
 
 from replay_server.admission import ADMISSIONS
 from replay_server.batches import FileBudget, cache_budget
-from replay_server.buffer import ReplayBuffer
+from replay_server.buffer import ReplayBuffer, check_stored_config
 from replay_server.config import (MAX_TABLES, load_tables_file, parse_table_flag, table_config,
                                   table_dir)
 from replay_server.errors import ReplayError
@@ -142,6 +142,8 @@ def main(argv: list[str] | None = None) -> None:
         _check_port_free(args.host, args.port)
         _raise_open_files_limit(args.max_sample_files)
         files, cache = FileBudget(args.max_sample_files), cache_budget(args.cache_mb)
+        for name, config in configs.items():  # every table's, before opening any
+            check_stored_config(config, table_dir(args.data_dir, name), name)
         for name, config in configs.items():
             tables[name] = ReplayBuffer(config, table_dir(args.data_dir, name), name, files, cache)
         server = ReplayServer(tables, ServerOptions(
@@ -156,8 +158,10 @@ def main(argv: list[str] | None = None) -> None:
         threading.Thread(target=_watch_parent, args=(os.getppid(), stop), daemon=True).start()
     print(f"replay server listening on {args.host}:{server.port}", flush=True)
     for name, table in tables.items():
-        log.info("table %r: admission %s, sampling %s, capacity %d steps, data dir %s", name,
-                 table.config.admission, table.config.sampling, table.config.capacity_steps,
+        info = table.info()
+        log.info("table %r: admission %s, sampling %s, capacity %d steps, %d episodes (%d "
+                 "steps) restored from %s", name, table.config.admission, table.config.sampling,
+                 table.config.capacity_steps, info["num_episodes"], info["num_steps"],
                  table.dir.root)
     _report_until(stop, tables, args.status_interval)
     log.info("shutting down: draining for up to %.0f s", args.grace)

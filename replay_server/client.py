@@ -117,9 +117,10 @@ class ReplayClient:
         return InsertResult(response.episodes_received, response.episodes_admitted,
                             response.duplicate, list(response.episode_ids))
 
-    def writer(self, table: str = "", max_queued: int = 256, max_batch: int = 64) -> "EpisodeWriter":
+    def writer(self, table: str = "", max_queued: int = 256, max_batch: int = 64,
+               timeout: float | None = None) -> "EpisodeWriter":
         """A background writer: `insert` returns at once, episodes go in batches."""
-        return EpisodeWriter(self, table, max_queued, max_batch)
+        return EpisodeWriter(self, table, max_queued, max_batch, timeout)
 
     def sample(self, batch_size: int, sequence_length: int, num_batches: int = 0,
                prefetch: int = 2, timeout_seconds: float = 0.0, max_message_bytes: int = 0,
@@ -130,6 +131,8 @@ class ReplayClient:
         (transition learners; see replay.proto's Windows)."""
         if windows not in WINDOWS:
             raise ValueError(f"windows: {windows!r}; choose from {sorted(WINDOWS)}")
+        if prefetch < 1:
+            raise ValueError(f"prefetch: must be >= 1, got {prefetch}")
         request = replay_pb2.SampleSequencesRequest(
             batch_size=batch_size, sequence_length=sequence_length, num_batches=num_batches,
             timeout_seconds=timeout_seconds, max_message_bytes=max_message_bytes, table=table,
@@ -201,9 +204,10 @@ class BatchIterator:
 
     It reads SampleStream and acknowledges each batch as the caller takes it, so
     the server runs at most `prefetch_batches` batches ahead (nothing stale piles
-    up, and a queue table hands out only what is read). A stream the server drops
-    as UNAVAILABLE is reopened with backoff (for the batches still owed, when a
-    count was asked for).
+    up, and a queue table hands out at most that many more than are read). A
+    stream the server drops as UNAVAILABLE is reopened with backoff (for the
+    batches still owed, when a count was asked for). After `close()`, iteration
+    stops.
     """
 
     _DONE = object()
@@ -213,20 +217,24 @@ class BatchIterator:
         self._queue: queue.Queue = queue.Queue()  # bounded by the server's pacing
         self._closed = False
         self._stream = None
+        self._lock = threading.Lock()  # orders close() against opening a stream
         self._thread = threading.Thread(target=self._run, daemon=True, name="replay-prefetch")
         self._thread.start()
 
     def _run(self) -> None:
-        delivered, failures = 0, 0
+        delivered, failures, ending = 0, 0, self._DONE
         try:
-            while not self._closed:
+            while True:
                 remaining = self._request.num_batches - delivered if self._request.num_batches else 0
                 request = replay_pb2.SampleSequencesRequest()
                 request.CopyFrom(self._request)
                 request.num_batches = remaining
                 acks = queue.Queue()  # this stream's: a reopened one counts afresh
-                self._stream = self._client._sample_rpc(_stream_requests(request, acks),
-                                                        metadata=self._client._metadata)
+                with self._lock:
+                    if self._closed:
+                        return
+                    self._stream = self._client._sample_rpc(_stream_requests(request, acks),
+                                                            metadata=self._client._metadata)
                 try:
                     for batch in self._batches(self._stream):
                         self._queue.put((batch, acks))
@@ -241,9 +249,10 @@ class BatchIterator:
                     failures += 1
                 finally:
                     acks.put(None)  # ends the request side
-            self._queue.put(self._DONE)
         except BaseException as e:  # surfaced to the consumer, not lost in the thread
-            self._queue.put(e)
+            ending = e
+        finally:
+            self._queue.put(ending)
 
     def _batches(self, stream) -> Iterator[dict[str, np.ndarray]]:
         batch = None
@@ -266,6 +275,8 @@ class BatchIterator:
         return self
 
     def __next__(self) -> dict[str, np.ndarray]:
+        if self._closed:
+            raise StopIteration
         item = self._queue.get()
         if item is self._DONE or isinstance(item, BaseException):
             self._queue.put(item)  # the stream has ended: every later call ends the same way
@@ -277,9 +288,10 @@ class BatchIterator:
         return batch
 
     def close(self) -> None:
-        self._closed = True
-        if self._stream is not None:
-            self._stream.cancel()
+        with self._lock:
+            self._closed = True
+            if self._stream is not None:
+                self._stream.cancel()
         self._thread.join(timeout=5)
 
     def __enter__(self):
@@ -298,20 +310,22 @@ def _stream_requests(request: replay_pb2.SampleSequencesRequest,
 
 
 class EpisodeWriter:
-    """Inserts in the background: `insert` queues an episode and returns; a thread sends
-    what is queued as one exactly-once stream of up to `max_batch` episodes at a time.
+    """Inserts in the background: `insert` copies the episode into a queue and returns; a
+    thread sends what is queued as one exactly-once stream of up to `max_batch` episodes.
 
     At most `max_queued` episodes wait (then `insert` blocks). A failed send is not
     retried beyond the client's own UNAVAILABLE retries: its error is raised by the next
-    `insert`, `flush` or `close`, and its episodes, and those sent from the queue before
-    the error is raised, are dropped. `flush` waits until everything queued is sent and
-    returns the ids given since the last flush, in insertion order.
+    `insert`, `flush` or `close`, and its episodes, and those queued behind it until then,
+    are dropped. Each send may take `timeout` seconds (None: no bound). `flush` waits until
+    everything queued is sent and returns the ids given since the last flush, in order.
     """
 
-    def __init__(self, client: ReplayClient, table: str, max_queued: int, max_batch: int):
+    def __init__(self, client: ReplayClient, table: str, max_queued: int, max_batch: int,
+                 timeout: float | None):
         if max_queued < 1 or max_batch < 1:
             raise ValueError(f"max_queued ({max_queued}) and max_batch ({max_batch}) must be >= 1")
         self._client, self._table, self._max_batch = client, table, max_batch
+        self._timeout = timeout
         self._queue: queue.Queue = queue.Queue(maxsize=max_queued)
         self._error: BaseException | None = None
         self._ids: list[int] = []
@@ -322,16 +336,15 @@ class EpisodeWriter:
 
     def insert(self, episode: Mapping[str, np.ndarray], metadata: Mapping[str, str] | None = None,
                score: float = 0.0) -> None:
+        """Queues a copy (the caller may reuse its arrays at once)."""
         self._raise_error()
         if self._closed:
             raise ValueError("insert: the writer is closed")
-        self._queue.put((episode, dict(metadata or {}), float(score)))
+        copy = {name: np.array(array) for name, array in episode.items()}
+        self._queue.put((copy, dict(metadata or {}), float(score)))
 
     def _run(self) -> None:
-        while True:
-            item = self._queue.get()
-            if item is None:
-                return
+        while (item := self._queue.get()) is not None:
             batch = [item]
             while len(batch) < self._max_batch:
                 try:
@@ -344,8 +357,9 @@ class EpisodeWriter:
                 batch.append(more)
             try:
                 if self._error is None:
-                    result = self._client.insert([b[0] for b in batch], [b[1] for b in batch],
-                                                 [b[2] for b in batch], table=self._table)
+                    result = self._client.insert(
+                        [b[0] for b in batch], [b[1] for b in batch], [b[2] for b in batch],
+                        table=self._table, timeout=self._timeout)
                     with self._lock:
                         self._ids += result.ids
             except BaseException as e:  # raised in the caller's thread
@@ -359,24 +373,32 @@ class EpisodeWriter:
             error, self._error = self._error, None
             raise error
 
-    def flush(self) -> list[int]:
-        """Waits until every queued episode is sent; returns the ids given since the last flush."""
-        self._queue.join()
+    def flush(self, timeout: float | None = None) -> list[int]:
+        """Waits until every queued episode is sent (TimeoutError after `timeout` seconds);
+        returns the ids given since the last flush."""
+        end = None if timeout is None else time.monotonic() + timeout
+        with self._queue.all_tasks_done:
+            while self._queue.unfinished_tasks:
+                remaining = None if end is None else end - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    raise TimeoutError(f"flush: {self._queue.unfinished_tasks} episodes not sent "
+                                       f"after {timeout} s")
+                self._queue.all_tasks_done.wait(remaining)
         self._raise_error()
         with self._lock:
             ids, self._ids = self._ids, []
         return ids
 
-    def close(self) -> list[int]:
-        """Flushes and stops the thread (raises a send's error, like `flush`)."""
+    def close(self, timeout: float | None = None) -> list[int]:
+        """Flushes (raising like `flush`) and stops the thread."""
         if self._closed:
             return []
         try:
-            return self.flush()
+            return self.flush(timeout)
         finally:
             self._closed = True
             self._queue.put(None)
-            self._thread.join()
+            self._thread.join(timeout)
 
     def __enter__(self):
         return self

@@ -28,6 +28,7 @@ from replay_server.tensors import RESERVED_FIELDS, Signature, parse_field_spec
 TABLE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 TABLES_DIR = "tables"
 MAX_TABLES = 64
+MAX_COUNT = 2**53  # integer settings: far beyond any real table, within int64 and float64
 
 
 @dataclass(frozen=True)
@@ -57,21 +58,21 @@ class TableConfig:
 
     def __post_init__(self):
         checks = {
-            "capacity_steps": self.capacity_steps > 0,
+            "capacity_steps": 0 < self.capacity_steps <= MAX_COUNT,
             "admission": self.admission in ADMISSIONS,
             "sampling": self.sampling in SAMPLINGS,
             "recent_fraction": 0.0 <= self.recent_fraction <= 1.0,
             "reward_temperature": self.reward_temperature > 0,
             "samples_per_insert": self.samples_per_insert >= 0,
             "min_steps": 0 <= self.min_steps <= self.capacity_steps,
-            "snapshot_every": self.snapshot_every > 0,
-            "max_sample_rows": self.max_sample_rows > 0,
-            "max_batch_bytes": self.max_batch_bytes > 0,
-            "max_metadata_keys": self.max_metadata_keys >= 0,
-            "max_metadata_bytes": self.max_metadata_bytes >= 0,
+            "snapshot_every": 0 < self.snapshot_every <= MAX_COUNT,
+            "max_sample_rows": 0 < self.max_sample_rows <= MAX_COUNT,
+            "max_batch_bytes": 0 < self.max_batch_bytes <= MAX_COUNT,
+            "max_metadata_keys": 0 <= self.max_metadata_keys <= MAX_COUNT,
+            "max_metadata_bytes": 0 <= self.max_metadata_bytes <= MAX_COUNT,
             "stage_factor": self.stage_factor > 0,
-            "dedup_window": self.dedup_window >= 0,
-            "max_staged_bytes": self.max_staged_bytes > 0,
+            "dedup_window": 0 <= self.dedup_window <= MAX_COUNT,
+            "max_staged_bytes": 0 < self.max_staged_bytes <= MAX_COUNT,
         }
         for name, ok in checks.items():
             if not ok:
@@ -179,7 +180,9 @@ def table_config(base: dict, settings: dict, name: str) -> TableConfig:
 
 
 def _convert(raw, kind: type, where: str):
-    if isinstance(raw, kind) and not (kind is int and isinstance(raw, bool)):
+    if isinstance(raw, bool) != (kind is bool) and not isinstance(raw, str):
+        raise ValueError(f"{where}: expected {kind.__name__}, got {raw!r}")
+    if isinstance(raw, kind):
         return raw
     if not isinstance(raw, str) and not (kind is float and isinstance(raw, int)):
         raise ValueError(f"{where}: expected {kind.__name__}, got {raw!r}")

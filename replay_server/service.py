@@ -17,6 +17,7 @@ import math
 import threading
 import time
 from concurrent import futures
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import grpc
@@ -53,6 +54,7 @@ class ReplayServicer:
         self._insert_pool = futures.ThreadPoolExecutor(options.workers, thread_name_prefix="insert")
         self._sample_pool = futures.ThreadPoolExecutor(options.workers, thread_name_prefix="sample")
         self._changed = asyncio.Event()
+        self._credits: set[Credit] = set()
         self._rejections = RejectionLog()
         for table in tables.values():
             table.on_change.append(lambda: self._loop.call_soon_threadsafe(self._wake_samplers))
@@ -71,6 +73,8 @@ class ReplayServicer:
     def _wake_samplers(self) -> None:
         self._changed.set()
         self._changed = asyncio.Event()
+        for credit in self._credits:  # streams waiting for acknowledgements see a shutdown
+            credit.wake()
 
     async def _insert_work(self, fn, *args):
         return await self._loop.run_in_executor(self._insert_pool, functools.partial(fn, *args))
@@ -155,7 +159,8 @@ class ReplayServicer:
             if not 0 < depth <= MAX_PREFETCH:
                 raise InvalidArgument(f"prefetch_batches: must be in [0, {MAX_PREFETCH}], "
                                       f"got {request.prefetch_batches}")
-            credit = Credit(depth)
+            credit = Credit(depth, lambda: self._table(request.table).closing)
+            self._credits.add(credit)
             acks = asyncio.ensure_future(credit.read_acks(request_iterator))
             await self._send_batches(request, context, credit)
         except Exception as e:
@@ -163,6 +168,7 @@ class ReplayServicer:
         finally:
             if acks is not None:
                 acks.cancel()
+                self._credits.discard(credit)
 
     async def _send_batches(self, request, context, credit: "Credit | None") -> None:
         """Writes to the context, not an async generator: a cancelled call then raises
@@ -245,12 +251,10 @@ class ReplayServicer:
                 raise
             if rows is not None:
                 return rows
-            reason = table.blocked_reason() or (
-                f"the queue holds fewer than {request.batch_size} episodes"
-                if table.selector.consumes else "a commit being journaled")
+            reason = table.waiting_reason(request.batch_size, request.sequence_length, inside)
             remaining = None if deadline is None else deadline - time.monotonic()
             if remaining is not None and remaining <= 0:
-                raise DeadlineExceeded(f"rate limiter: {reason}")
+                raise DeadlineExceeded(f"sampling waited: {reason}")
             try:
                 await asyncio.wait_for(changed.wait(), min(remaining or _WAIT_POLL, _WAIT_POLL))
             except TimeoutError:
@@ -264,14 +268,15 @@ class ReplayServicer:
             table = self._table(request.table)
             info = await self._sample_work(table.info, request.group_by,
                                            self.max_message_bytes // 4)
+            signature = [replay_pb2.FieldSpec(name=name, dtype=spec.dtype, shape=spec.shape)
+                         for name, spec in info.pop("signature").items()]
+            limits = replay_pb2.ServerLimits(max_message_bytes=self.max_message_bytes,
+                                             max_prefetch_batches=MAX_PREFETCH, **table.limits())
+            return replay_pb2.GetInfoResponse(signature=signature, limits=limits,
+                                              table=request.table, tables=sorted(self.tables),
+                                              **info)
         except Exception as e:
             await self._abort(context, e)
-        signature = [replay_pb2.FieldSpec(name=name, dtype=spec.dtype, shape=spec.shape)
-                     for name, spec in info.pop("signature").items()]
-        limits = replay_pb2.ServerLimits(max_message_bytes=self.max_message_bytes,
-                                         max_prefetch_batches=MAX_PREFETCH, **table.limits())
-        return replay_pb2.GetInfoResponse(signature=signature, limits=limits, table=request.table,
-                                          tables=sorted(self.tables), **info)
 
     async def _table_work(self, data: bytes, context, request_class, work):
         """Parses a request naming a table and runs work(table, request) in the insert pool
@@ -312,10 +317,11 @@ class ReplayServicer:
 class Credit:
     """SampleStream's pacing: a batch may start while fewer than `depth` sent batches are
     unacknowledged; once the client has closed its side, the stream ends when the credit
-    runs out."""
+    runs out, and when `closing()` turns true (shutdown; `wake` re-checks) at once."""
 
-    def __init__(self, depth: int):
+    def __init__(self, depth: int, closing: Callable[[], bool]):
         self.depth = depth
+        self._closing = closing
         self.started = self.acknowledged = 0
         self._ended = False
         self._error: ReplayError | None = None
@@ -325,10 +331,10 @@ class Credit:
         try:
             async for data in request_iterator:
                 taken = _parse(replay_pb2.SampleStreamRequest, data).batches_taken
-                if not 0 <= taken <= self.started - self.acknowledged:
+                if not 0 < taken <= self.started - self.acknowledged:
                     raise InvalidArgument(
-                        f"batches_taken: {taken} would acknowledge {self.acknowledged + taken} "
-                        f"batches in all; {self.started} were sent")
+                        f"batches_taken: must be >= 1 and acknowledge no more than were sent; "
+                        f"{taken} would make {self.acknowledged + taken}, {self.started} were sent")
                 self.acknowledged += taken
                 self._event.set()
         except ReplayError as e:
@@ -342,6 +348,8 @@ class Credit:
         while True:
             if self._error is not None:
                 raise self._error
+            if self._closing():
+                raise Unavailable("the server is shutting down")
             if self.started < self.acknowledged + self.depth:
                 self.started += 1
                 return True
@@ -349,6 +357,9 @@ class Credit:
                 return False
             self._event.clear()
             await self._event.wait()
+
+    def wake(self) -> None:
+        self._event.set()
 
 
 class RejectionLog:

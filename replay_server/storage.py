@@ -270,7 +270,10 @@ class DataDir:
         self.config_path = self.root / "config.json"
         self.snapshot_path = self.root / "snapshot.json"
         for d in (self.root, self.episodes, self.incoming):
-            d.mkdir(parents=True, exist_ok=True)
+            try:
+                d.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                raise ValueError(f"data_dir: cannot create {d} ({e.strerror or e})") from None
         self._lock = open(self.root / "LOCK", "w")
         try:
             fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)

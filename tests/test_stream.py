@@ -2,6 +2,7 @@
 
 import queue
 import signal
+import threading
 import time
 
 import grpc
@@ -61,6 +62,7 @@ def test_the_server_sends_at_most_prefetch_batches_beyond_the_acknowledged(start
     ({"windows": 7}, None, "windows"),
     ({}, 5, "batches_taken"),
     ({}, -1, "batches_taken"),
+    ({}, 0, "batches_taken"),  # acknowledges nothing: a flood of them would cost CPU for nothing
 ])
 def test_bad_stream_requests_are_refused_by_name(start_server, request_fields, ack, names):
     server = start_server(capacity=1000)
@@ -175,3 +177,59 @@ def test_the_writer_surfaces_a_failed_send_on_the_next_call(start_server):
         assert error.value.code() == grpc.StatusCode.INVALID_ARGUMENT
         assert "valid" in error.value.details()
         assert client.info(table="side")["num_episodes"] == 1
+
+
+def test_closing_a_sample_iterator_stops_it_promptly_from_any_thread(start_server):
+    server = start_server("--min-steps", "1", capacity=1000)  # an empty table waits
+    with server.client() as client:
+        client.insert([make_episode(5)])
+        for _ in range(5):  # closed before its stream opened, the thread used to open it anyway
+            batches = client.sample(2, 2)
+            start = time.monotonic()
+            batches.close()
+            assert time.monotonic() - start < 2 and not batches._thread.is_alive()
+            with pytest.raises(StopIteration):
+                next(batches)
+        batches = client.sample(2, 2, prefetch=1)
+        next(batches)
+        client.reset()  # nothing left to sample: a blocked next() waits ...
+        waiting = []
+        consumer = threading.Thread(target=lambda: waiting.append(list(batches)))
+        consumer.start()
+        time.sleep(0.5)
+        batches.close()  # ... until another thread closes the iterator
+        consumer.join(5)
+        assert not consumer.is_alive() and len(waiting) == 1
+
+
+def test_sigterm_does_not_wait_for_a_stream_that_is_not_acknowledging(start_server):
+    server = start_server("--grace", "20", capacity=1000)
+    with server.client() as client:
+        client.insert([make_episode(5)])
+        batches = client.sample(2, 2, prefetch=1)
+        next(batches)  # acknowledged; the server sends one more, then waits for credit
+        assert wait_until(lambda: sampled(client) == 2)
+        start = time.monotonic()
+        server.proc.send_signal(signal.SIGTERM)
+        assert server.proc.wait(30) == 0
+        assert time.monotonic() - start < 5  # it used to wait out the whole grace
+        batches.close()
+
+
+def test_the_writer_copies_episodes_and_bounds_a_flush(start_server):
+    server = start_server(capacity=1000)
+    with server.client() as client:
+        writer = client.writer(timeout=5.0)
+        episode = make_episode(5, tag=7)
+        writer.insert(episode)
+        episode["tag"][:] = -1  # an agent reusing its buffers
+        writer.flush()
+        assert np.all(next(iter(client.sample(4, 5, num_batches=1)))["tag"] == 7)
+        server.proc.send_signal(signal.SIGSTOP)
+        try:
+            writer.insert(make_episode(5))
+            with pytest.raises(TimeoutError, match="not sent"):
+                writer.flush(timeout=1.0)
+        finally:
+            server.proc.send_signal(signal.SIGCONT)
+        writer.close(timeout=10)

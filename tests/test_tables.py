@@ -108,6 +108,7 @@ def test_a_stream_may_not_switch_tables(start_server):
     (["--table", "side", "--table", "side"], "twice"),
     (["--table", "side:field=obs:uint99:3"], "uint99"),
     (["--tables-file", "/nonexistent/tables.toml"], "--tables-file"),
+    (["--table", "side:capacity_steps=99999999999999999999"], "capacity_steps"),
 ])
 def test_bad_table_settings_print_one_line_naming_them_and_exit_2(tmp_path, flags, names):
     proc = subprocess.run([sys.executable, "-m", "replay_server", "--data-dir", str(tmp_path / "d"),
@@ -122,7 +123,8 @@ def test_a_bad_tables_file_names_the_table_and_key(tmp_path):
     path = tmp_path / "t.toml"
     for text, names in (("[tables.q]\ncapacity_steps = 'ten'\n", "table 'q': capacity_steps"),
                         ("[tables.q]\ncapacity_steps = 10\nmin_steps = 20\n", "min_steps"),
-                        ("[other]\nx = 1\n", "[tables.NAME]"), ("[tables.q\n", "cannot read")):
+                        ("[other]\nx = 1\n", "[tables.NAME]"), ("[tables.q\n", "cannot read"),
+                        ("[tables.q]\nsamples_per_insert = true\n", "samples_per_insert")):
         path.write_text(text)
         proc = subprocess.run([sys.executable, "-m", "replay_server", "--data-dir",
                                str(tmp_path / "d"), "--capacity-steps", "100", "--port", "0",
@@ -201,3 +203,29 @@ def test_get_info_shows_the_signature_fixed_by_flags_before_any_insert(start_ser
     assert [(s.name, s.dtype, tuple(s.shape)) for s in response.signature] == [
         ("obs", "uint8", (7, 7, 3)), ("reward", "float32", ())]
     assert response.num_episodes == 0 and list(response.tables) == [""]
+
+
+def test_a_table_whose_data_dir_has_other_settings_is_named_in_one_line(start_server, tmp_path):
+    server = start_server("--table", "side:capacity_steps=20", capacity=100)
+    assert server.stop() == 0
+    (tmp_path / "blocked").write_text("a file where the data dir would go")
+    for data_dir, flags, names in (
+            (server.data_dir, ["--table", "side:capacity_steps=30"], "table 'side': capacity_steps"),
+            (tmp_path / "blocked", [], "--data-dir")):
+        proc = subprocess.run([sys.executable, "-m", "replay_server", "--data-dir", str(data_dir),
+                               "--capacity-steps", "100", "--port", "0", *flags],
+                              capture_output=True, text=True, timeout=60)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1 and names in lines[0], proc.stderr
+
+
+def test_queue_hand_outs_are_counted_durably(start_server):
+    server = start_server("--sampling", "queue", capacity=1000)
+    with server.client() as client:
+        client.insert([make_episode(3, tag=t) for t in range(4)])
+        next(iter(client.sample(2, 3, num_batches=1)))
+    server.stop(signal.SIGKILL)
+    restarted = start_server("--sampling", "queue", data_dir=server.data_dir, capacity=1000)
+    with restarted.client() as client:
+        info = client.info()
+        assert (info["batches_sampled"], info["steps_sampled"], info["num_episodes"]) == (1, 6, 2)
