@@ -229,3 +229,27 @@ def test_queue_hand_outs_are_counted_durably(start_server):
     with restarted.client() as client:
         info = client.info()
         assert (info["batches_sampled"], info["steps_sampled"], info["num_episodes"]) == (1, 6, 2)
+
+
+def test_a_disk_fault_in_one_table_rolls_back_there_and_leaves_the_others(start_faulty_server):
+    server = start_faulty_server("--table", "side:capacity_steps=30", capacity=100)
+    with server.client(retries=0) as client:
+        for tag in range(3):
+            client.insert([make_episode(10, tag=tag)], table="side")
+        before = client.info(table="side")
+        server.faults.set({"op": "writev", "path": "tables/side/journal-", "errno": "ENOSPC",
+                           "times": 1, "fired": "hit"})
+        with pytest.raises(grpc.RpcError) as error:
+            client.insert([make_episode(10, tag=3)], table="side")  # would evict tag 0
+        assert error.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert client.info(table="side") == before
+        assert client.insert([make_episode(10, tag=9)]).admitted == 1  # the default table
+        client.insert([make_episode(10, tag=4)], table="side")  # the space is back
+    assert server.stop() == 0
+    restarted = start_faulty_server("--table", "side:capacity_steps=30", data_dir=server.data_dir,
+                                    capacity=100)
+    with restarted.client() as client:
+        assert client.info(table="side", group_by="")["num_episodes"] == 3
+        tags = {int(t) for b in client.sample(16, 2, num_batches=3, table="side")
+                for t in b["tag"][:, 0]}
+        assert tags == {1, 2, 4} and client.info()["num_episodes"] == 1
