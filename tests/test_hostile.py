@@ -306,7 +306,7 @@ def test_the_call_limit_leaves_health_answering(start_server):
 
 
 def test_a_client_that_stops_reading_loses_its_stream_and_its_files(start_server):
-    server = start_server("--stall-seconds", "1", capacity=10_000)
+    server = start_server("--stall-seconds", "1", "--cache-mb", "0", capacity=10_000)  # files, not memory
     with server.client() as client:
         client.insert([{"obs": np.full((100, 4096), i, np.uint8)} for i in range(20)])
     stub = stub_for(server)
