@@ -181,7 +181,10 @@ class ReplayServicer:
         for batch_index in batches:
             if credit is not None and not await credit.take():
                 return  # the client closed its side and has taken what it allowed
-            rows = await self._next_batch(table, request, inside, rng, limit, context)
+            rows = await self._next_batch(table, request, inside, rng, limit, batch_index, context)
+            if isinstance(rows, bytes):  # one message, already read and encoded
+                await self._write(context, rows)
+                continue
             reading = None  # a chunk being read: the files close once it is done
             try:
                 per_message = wire.max_rows_per_message(rows.specs(), limit)
@@ -201,7 +204,8 @@ class ReplayServicer:
         """Sends one message; a client that takes none for --stall-seconds loses the call
         (its batch holds episode files, which other samplers need)."""
         try:
-            await asyncio.wait_for(context.write(message), self._stall_seconds)
+            async with asyncio.timeout(self._stall_seconds):
+                await context.write(message)
         except TimeoutError:
             raise DeadlineExceeded(f"stream: the client took no message for "
                                    f"{self._stall_seconds:g} s (--stall-seconds)") from None
@@ -237,13 +241,13 @@ class ReplayServicer:
         return min(request.max_message_bytes or DEFAULT_CHUNK_BYTES, self.max_message_bytes)
 
     async def _next_batch(self, table: ReplayBuffer, request, inside: bool, rng, limit: int,
-                          context) -> SampledRows:
-        """Samples one batch, waiting (on an event, not a thread) while the rate limiter says so."""
+                          batch_index: int, context) -> SampledRows | bytes:
+        """Samples one batch, waiting (on an event, not a thread) while the rate limiter says so;
+        a batch that fits in one message comes back as that message."""
         deadline = _deadline(request.timeout_seconds, context)
         while True:
             changed = self._changed  # taken first: a commit after this point wakes the wait
-            work = self._sample_pool.submit(table.sample, request.batch_size,
-                                            request.sequence_length, rng, limit, inside)
+            work = self._sample_pool.submit(_draw, table, request, inside, rng, limit, batch_index)
             try:
                 rows = await asyncio.wrap_future(work)
             except asyncio.CancelledError:  # the draw may finish anyway: close what it opened
@@ -389,8 +393,22 @@ def _discard_staged(work: futures.Future) -> None:
         work.result()[0].discard()
 
 
+def _draw(table: ReplayBuffer, request, inside: bool, rng, limit: int,
+          batch_index: int) -> SampledRows | bytes | None:
+    """`table.sample`, and when the batch fits in one message, that message too: one thread
+    hop per batch instead of two, most of a small batch's overhead."""
+    rows = table.sample(request.batch_size, request.sequence_length, rng, limit, inside)
+    if rows is None or wire.max_rows_per_message(rows.specs(), limit) < request.batch_size:
+        return rows
+    try:
+        return _chunk(rows, batch_index, 0, request.batch_size, request.batch_size)
+    finally:
+        rows.close()
+
+
 def _close_rows(work: futures.Future) -> None:
-    if not work.cancelled() and work.exception() is None and work.result() is not None:
+    if not work.cancelled() and work.exception() is None and \
+            isinstance(work.result(), SampledRows):
         work.result().close()
 
 
