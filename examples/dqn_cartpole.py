@@ -401,6 +401,16 @@ def summarize(runs: list[dict]) -> dict:
     return summary
 
 
+def permutation_p(a: list[float], b: list[float], resamples: int = 20_000) -> float:
+    """Two-sided permutation test of the difference in means (seeded; the exact test
+    enumerates only C(10, 5) = 252 splits, so resampling is plenty)."""
+    rng = np.random.default_rng(0)
+    pooled, observed = np.array(a + b), abs(np.mean(a) - np.mean(b))
+    diffs = [abs(np.mean(x[:len(a)]) - np.mean(x[len(a):]))
+             for x in (rng.permutation(pooled) for _ in range(resamples))]
+    return (1 + sum(d >= observed - 1e-12 for d in diffs)) / (1 + resamples)
+
+
 def print_table(result: dict) -> None:
     print(f"\nDQN {Args.env_id}, {result['cpu_count']} CPUs, load average "
           f"{result['loadavg_before'][0]:.2f} before, {result['loadavg_after'][0]:.2f} after")
@@ -412,6 +422,12 @@ def print_table(result: dict) -> None:
               f"{t['wall_s_median']:.1f} | {t['us_per_step_median']:.0f} | "
               f"{100 * t['replay_share_mean']:.1f} % [{100 * t['replay_share_min']:.1f}, "
               f"{100 * t['replay_share_max']:.1f}] |")
+    per = {b: [r for r in result["runs"] if r["replay"] == b] for b in ("server", "ring")}
+    for key in ("replay_share", "us_per_step", "steps_to_195"):
+        values = {b: [r[key] for r in runs if r[key] is not None] for b, runs in per.items()}
+        print(f"server vs ring {key}: permutation p = "
+              f"{permutation_p(values['server'], values['ring']):.4f} "
+              f"(n = {len(values['server'])} + {len(values['ring'])})")
     print(f"server share / ring share: {result['server_share_over_ring_share']:.1f}x; "
           f"target server share <= 10 %: {'met' if result['target_met'] else 'MISSED'}; "
           f"wall time per step, server / ring: {result['server_us_per_step_over_ring']:.2f}x; "
@@ -437,6 +453,8 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, argparse.Namespace]
             p.add_argument(flag, type=field.type, default=field.default,
                            choices=("ring", "server") if field.name == "replay" else None)
     p.add_argument("--bench", action="store_true", help="run both replays on --seeds")
+    p.add_argument("--show", type=Path, metavar="JSON",
+                   help="print a bench's table (and permutation tests) from its JSON")
     p.add_argument("--seeds", default="0-4", help='seeds for --bench: "0-4" or "0,2,5"')
     p.add_argument("--bench-out", type=Path, default=Path("docs/bench/dqn_cartpole.json"))
     p.add_argument("--results", type=Path, default=Path("docs/results/dqn_cartpole"))
@@ -460,7 +478,9 @@ def as_flags(args: Args) -> list[str]:
 
 if __name__ == "__main__":
     args, options = parse_args()
-    if options.bench:
+    if options.show:
+        print_table(json.loads(options.show.read_text()))
+    elif options.bench:
         bench(parse_seeds(options.seeds), args, options.bench_out, options.results)
     else:
         train(args)

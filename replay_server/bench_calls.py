@@ -18,6 +18,7 @@ their files (--cache-mb 0).
 """
 
 import argparse
+import json
 import os
 import statistics
 import sys
@@ -147,7 +148,11 @@ def main(argv: list[str] | None = None) -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--calls", type=int, default=300, help="calls timed per case")
     parser.add_argument("--out", type=Path, default=Path("docs/bench/replay_server_calls.json"))
+    parser.add_argument("--show", type=Path, metavar="JSON", help="print a report's table")
     args = parser.parse_args(argv)
+    if args.show:
+        print(render(json.loads(args.show.read_text())))
+        return
     if args.calls < 1:
         parser.error("--calls: must be >= 1")
     report = run(args.calls)
