@@ -265,10 +265,10 @@ class ReplayBuffer:
                 self._durable_id = self.counters["next_id"]
                 if stream.insert_id:
                     self._remember(stream.insert_id, len(stream.staged), len(kept), first_id)
-                for item in stream.staged:
-                    if (item.arrays is not None and item.entry.id in self.index.entries
-                            and self.cache.try_take(item.nbytes)):
+                for item in stream.staged:  # their cache bytes were taken when staged
+                    if item.arrays is not None and item.entry.id in self.index.entries:
                         self.cached[item.entry.id] = (item.arrays, item.nbytes)
+                        item.arrays = None  # the cache owns it now; the rest the stream gives back
             self._delete(evicted)
         self._changed()
         self._snapshot_if_due()
@@ -590,6 +590,7 @@ class ReplayBuffer:
                 "signature": dict(self.signature or {}),
                 **{k: v for k, v in self.counters.items() if k != "next_id"},
                 "metadata_bytes": self.index.metadata_bytes,
+                "cached_bytes": sum(nbytes for _, nbytes in self.cached.values()),
             }
             entries = list(self.index.entries.values()) if group_by else []
         episodes, steps = Counter(), Counter()  # counted outside the lock: commits go on
@@ -619,7 +620,7 @@ class ReplayBuffer:
                 "max_staged_bytes": min(int(2 * self.config.stage_factor * capacity),
                                         self.config.max_staged_bytes),
                 "dedup_window": self.config.dedup_window,
-                "max_ids_per_request": MAX_IDS_PER_REQUEST}
+                "max_ids_per_request": MAX_IDS_PER_REQUEST, "cache_bytes": self.cache.limit}
 
     def checkpoint(self) -> Path:
         """Starts a new journal and writes snapshot.json naming it. Sampling waits only while

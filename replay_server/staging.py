@@ -32,7 +32,9 @@ class StagedEpisode:
     path: Path
     entry: Entry  # id assigned at commit
     nbytes: int
-    arrays: dict[str, np.ndarray] | None  # a copy for the buffer's cache, while it has room
+    # A copy for the buffer's cache, its bytes taken from the cache budget while it has room
+    # (so staged copies count against --cache-mb too); None once the buffer owns it.
+    arrays: dict[str, np.ndarray] | None
 
 
 class InsertStream:
@@ -95,7 +97,7 @@ class InsertStream:
                 raise disk_error(f"{where}: staging", e) from e
             self.signature = signature
             arrays = {name: np.array(a) for name, a in fields.items()} \
-                if self.buffer.cache.held + layout.size <= self.buffer.cache.limit else None
+                if self.buffer.cache.try_take(layout.size) else None
             self.staged.append(StagedEpisode(path, entry, layout.size, arrays))
             self.staged_bytes += layout.size
 
@@ -132,6 +134,9 @@ class InsertStream:
         self.closed = True
         for item in self.staged:
             remove_quietly(item.path)  # after a commit: already moved, nothing to remove
+            if item.arrays is not None:
+                self.buffer.cache.give_back(item.nbytes)
+                item.arrays = None
         self.buffer.release_staging(self.staged_bytes)
         self.staged.clear()
         self.staged_bytes = 0

@@ -55,3 +55,25 @@ def test_cached_rows_hold_no_files_and_removed_episodes_leave_the_cache(start_se
                 batch = next(iter(client.sample(16, 4, num_batches=1)))
                 assert np.all(batch["tag"] == 3)
         assert server.stop() == 0
+
+
+def test_the_cache_budget_counts_staged_copies_and_is_given_back(start_server):
+    """A budget of 0.05 MiB holds about 28 of these 1.8 KB episodes: never more, whether they
+    come in one stream or many, and refused or removed episodes give their bytes back."""
+    server = start_server("--cache-mb", "0.05", capacity=100_000)
+    limit = int(0.05 * 2**20)
+    with server.client(retries=0) as client:
+        client.insert([make_episode(10, tag=t) for t in range(100)])  # one stream
+        info = client.info()
+        assert info["limits"]["cache_bytes"] == limit and 0 < info["cached_bytes"] <= limit
+        full = info["cached_bytes"]
+        for _ in range(5):  # streams refused at their last episode stage copies first
+            with pytest.raises(grpc.RpcError):
+                client.insert([make_episode(10)] * 20 + [{"valid": np.ones(10, bool)}])
+        assert client.info()["cached_bytes"] == full
+        assert client.reset() == 100 and client.info()["cached_bytes"] == 0
+        client.insert([make_episode(10, tag=t) for t in range(100)])
+        assert client.info()["cached_bytes"] == full  # every byte came back
+        batch = next(iter(client.sample(64, 10, num_batches=1)))
+        assert np.all(batch["episode_id"] - 100 == batch["tag"][:, 0])  # cached or not, right rows
+    assert server.stop() == 0

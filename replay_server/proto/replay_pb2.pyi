@@ -140,7 +140,7 @@ class FieldSpec(_message.Message):
     def __init__(self, name: _Optional[str] = ..., dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class GetInfoResponse(_message.Message):
-    __slots__ = ("num_episodes", "num_steps", "capacity_steps", "admission", "sampling", "episodes_received", "steps_received", "signature", "steps_sampled", "batches_sampled", "samples_per_insert", "episodes_by_group", "steps_by_group", "groups_omitted", "metadata_bytes", "limits", "table", "tables")
+    __slots__ = ("num_episodes", "num_steps", "capacity_steps", "admission", "sampling", "episodes_received", "steps_received", "signature", "steps_sampled", "batches_sampled", "samples_per_insert", "episodes_by_group", "steps_by_group", "groups_omitted", "metadata_bytes", "limits", "table", "tables", "cached_bytes")
     class EpisodesByGroupEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -173,6 +173,7 @@ class GetInfoResponse(_message.Message):
     LIMITS_FIELD_NUMBER: _ClassVar[int]
     TABLE_FIELD_NUMBER: _ClassVar[int]
     TABLES_FIELD_NUMBER: _ClassVar[int]
+    CACHED_BYTES_FIELD_NUMBER: _ClassVar[int]
     num_episodes: int
     num_steps: int
     capacity_steps: int
@@ -191,10 +192,11 @@ class GetInfoResponse(_message.Message):
     limits: ServerLimits
     table: str
     tables: _containers.RepeatedScalarFieldContainer[str]
-    def __init__(self, num_episodes: _Optional[int] = ..., num_steps: _Optional[int] = ..., capacity_steps: _Optional[int] = ..., admission: _Optional[str] = ..., sampling: _Optional[str] = ..., episodes_received: _Optional[int] = ..., steps_received: _Optional[int] = ..., signature: _Optional[_Iterable[_Union[FieldSpec, _Mapping]]] = ..., steps_sampled: _Optional[int] = ..., batches_sampled: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., episodes_by_group: _Optional[_Mapping[str, int]] = ..., steps_by_group: _Optional[_Mapping[str, int]] = ..., groups_omitted: _Optional[int] = ..., metadata_bytes: _Optional[int] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., table: _Optional[str] = ..., tables: _Optional[_Iterable[str]] = ...) -> None: ...
+    cached_bytes: int
+    def __init__(self, num_episodes: _Optional[int] = ..., num_steps: _Optional[int] = ..., capacity_steps: _Optional[int] = ..., admission: _Optional[str] = ..., sampling: _Optional[str] = ..., episodes_received: _Optional[int] = ..., steps_received: _Optional[int] = ..., signature: _Optional[_Iterable[_Union[FieldSpec, _Mapping]]] = ..., steps_sampled: _Optional[int] = ..., batches_sampled: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., episodes_by_group: _Optional[_Mapping[str, int]] = ..., steps_by_group: _Optional[_Mapping[str, int]] = ..., groups_omitted: _Optional[int] = ..., metadata_bytes: _Optional[int] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., table: _Optional[str] = ..., tables: _Optional[_Iterable[str]] = ..., cached_bytes: _Optional[int] = ...) -> None: ...
 
 class ServerLimits(_message.Message):
-    __slots__ = ("max_message_bytes", "max_sample_rows", "max_batch_bytes", "max_metadata_keys", "max_metadata_bytes", "max_stream_bytes", "max_staged_bytes", "dedup_window", "max_ids_per_request", "max_prefetch_batches")
+    __slots__ = ("max_message_bytes", "max_sample_rows", "max_batch_bytes", "max_metadata_keys", "max_metadata_bytes", "max_stream_bytes", "max_staged_bytes", "dedup_window", "max_ids_per_request", "max_prefetch_batches", "cache_bytes")
     MAX_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
     MAX_SAMPLE_ROWS_FIELD_NUMBER: _ClassVar[int]
     MAX_BATCH_BYTES_FIELD_NUMBER: _ClassVar[int]
@@ -205,6 +207,7 @@ class ServerLimits(_message.Message):
     DEDUP_WINDOW_FIELD_NUMBER: _ClassVar[int]
     MAX_IDS_PER_REQUEST_FIELD_NUMBER: _ClassVar[int]
     MAX_PREFETCH_BATCHES_FIELD_NUMBER: _ClassVar[int]
+    CACHE_BYTES_FIELD_NUMBER: _ClassVar[int]
     max_message_bytes: int
     max_sample_rows: int
     max_batch_bytes: int
@@ -215,7 +218,8 @@ class ServerLimits(_message.Message):
     dedup_window: int
     max_ids_per_request: int
     max_prefetch_batches: int
-    def __init__(self, max_message_bytes: _Optional[int] = ..., max_sample_rows: _Optional[int] = ..., max_batch_bytes: _Optional[int] = ..., max_metadata_keys: _Optional[int] = ..., max_metadata_bytes: _Optional[int] = ..., max_stream_bytes: _Optional[int] = ..., max_staged_bytes: _Optional[int] = ..., dedup_window: _Optional[int] = ..., max_ids_per_request: _Optional[int] = ..., max_prefetch_batches: _Optional[int] = ...) -> None: ...
+    cache_bytes: int
+    def __init__(self, max_message_bytes: _Optional[int] = ..., max_sample_rows: _Optional[int] = ..., max_batch_bytes: _Optional[int] = ..., max_metadata_keys: _Optional[int] = ..., max_metadata_bytes: _Optional[int] = ..., max_stream_bytes: _Optional[int] = ..., max_staged_bytes: _Optional[int] = ..., dedup_window: _Optional[int] = ..., max_ids_per_request: _Optional[int] = ..., max_prefetch_batches: _Optional[int] = ..., cache_bytes: _Optional[int] = ...) -> None: ...
 
 class CheckpointRequest(_message.Message):
     __slots__ = ("table",)
