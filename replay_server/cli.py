@@ -206,14 +206,15 @@ def _check_port_free(host: str, port: int) -> None:
     line, and the promise is one line."""
     if port == 0:
         return
+    shown = f"[{host.strip('[]')}]" if ":" in host else host
     try:
-        family, kind, proto, _, address = socket.getaddrinfo(host.strip("[]"), port,
-                                                              type=socket.SOCK_STREAM)[0]
-        with socket.socket(family, kind, proto) as probe:
-            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            probe.bind(address)
+        for family, kind, proto, _, address in set(socket.getaddrinfo(
+                host.strip("[]"), port, type=socket.SOCK_STREAM)):
+            with socket.socket(family, kind, proto) as probe:
+                probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                probe.bind(address)
     except OSError as e:
-        raise ValueError(f"port: cannot bind {host}:{port} ({e.strerror or e})") from None
+        raise ValueError(f"port: cannot bind {shown}:{port} ({e.strerror or e})") from None
 
 
 def _close_quietly(tables: dict) -> None:

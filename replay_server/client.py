@@ -331,6 +331,7 @@ class EpisodeWriter:
         self._ids: list[int] = []
         self._lock = threading.Lock()
         self._closed = False
+        self._abandoned = False  # closed while a send was stuck: what is queued is dropped
         self._thread = threading.Thread(target=self._run, daemon=True, name="replay-writer")
         self._thread.start()
 
@@ -344,7 +345,7 @@ class EpisodeWriter:
         self._queue.put((copy, dict(metadata or {}), float(score)))
 
     def _run(self) -> None:
-        while (item := self._queue.get()) is not None:
+        while (item := self._queue.get()) is not None and not self._abandoned:
             batch = [item]
             while len(batch) < self._max_batch:
                 try:
@@ -393,12 +394,16 @@ class EpisodeWriter:
         """Flushes (raising like `flush`) and stops the thread."""
         if self._closed:
             return []
+        end = None if timeout is None else time.monotonic() + timeout
         try:
             return self.flush(timeout)
         finally:
             self._closed = True
-            self._queue.put(None)
-            self._thread.join(timeout)
+            try:
+                self._queue.put_nowait(None)
+            except queue.Full:  # a send is stuck (flush timed out): never wait on it here
+                self._abandoned = True
+            self._thread.join(None if end is None else max(0.0, end - time.monotonic()))
 
     def __enter__(self):
         return self

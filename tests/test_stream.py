@@ -233,3 +233,21 @@ def test_the_writer_copies_episodes_and_bounds_a_flush(start_server):
         finally:
             server.proc.send_signal(signal.SIGCONT)
         writer.close(timeout=10)
+
+
+def test_closing_a_writer_with_a_stuck_send_and_a_full_queue_keeps_its_timeout(start_server):
+    server = start_server(capacity=1000)
+    with server.client(retries=0) as client:
+        writer = client.writer(max_queued=2, max_batch=1)
+        writer.insert(make_episode(5))
+        writer.flush()
+        server.proc.send_signal(signal.SIGSTOP)  # connected, answering nothing
+        try:
+            for _ in range(3):  # one in flight, two queued: the queue is full
+                writer.insert(make_episode(5))
+            start = time.monotonic()
+            with pytest.raises(TimeoutError):
+                writer.close(timeout=1.0)
+            assert time.monotonic() - start < 5
+        finally:
+            server.proc.send_signal(signal.SIGCONT)
