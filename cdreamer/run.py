@@ -272,15 +272,14 @@ class Run:
     def _evaluate(self) -> None:
         total = self.schedule.total_steps
         if self.pending_eval and _ready(self.pending_eval[1]):
-            point, ref, groups, version = self.pending_eval
+            point, ref, groups, version, actors = self.pending_eval
             self.pending_eval = None
             try:
                 results = ray.get(ref)
             except ray.exceptions.RayError as e:
                 raise RunError(f"the evaluator failed: {cause(e)}") from None
             self.log.write({"kind": "replay", "env_step": point, "steps_by_task": groups})
-            self.log.write({"kind": "actors", "env_step": point, **{
-                key: [w.get(key) for w in self.worker_state] for key in ("version", "task", "pid")}})
+            self.log.write({"kind": "actors", "env_step": point, **actors})
             for task, (episodes, total_return, successes) in self.collected.items():
                 self.log.write({"kind": "collect", "env_step": point, "task": task,
                                 "episodes": episodes, "return": total_return / episodes,
@@ -297,8 +296,12 @@ class Run:
         # otherwise be evaluated with the fresh evaluator's untrained policy.
         if self.pending_eval is None and self.status and self.env_steps >= point and not self.done:
             groups = self.replay.info(group_by="task")["steps_by_group"]
+            # The actors as they are at the point, not when the evaluation ends (by then a
+            # worker may have taken newer weights).
+            actors = {key: [w.get(key) for w in self.worker_state]
+                      for key in ("version", "task", "pid")}
             self.pending_eval = (point, self.evaluator.evaluate.remote(self.weights), groups,
-                                 self.version)
+                                 self.version, actors)
             self.next_eval = (point // self.config.eval.every + 1) * self.config.eval.every
             if point >= total:
                 self.next_eval = total + 1  # only the final one is left
