@@ -45,6 +45,8 @@ class RunLog:
     def __init__(self, run_dir: Path):
         self.path = Path(run_dir) / "metrics.jsonl"
         self._file = open(self.path, "a")
+        if self._file.tell() and not self.path.read_bytes().endswith(b"\n"):
+            self._file.write("\n")  # after a torn last line (a killed run): a new line
         self._tb = SummaryWriter(str(Path(run_dir) / "tb"))
 
     def write(self, record: dict) -> None:

@@ -190,8 +190,11 @@ def main(argv: list[str] | None = None) -> None:
     if args.reps < 1:
         p.error("--reps: must be positive")
     report, groups = build(args.run_dirs, args.refs, args.performance, args.reps, args.seed)
-    write(report, groups, args.out)
     for s in report["skipped"]:
         print(f"skipped {s['run_dir']}: {s['reason']}", file=sys.stderr)
+    if not groups:
+        sys.exit(f"cdreamer report: none of the {_count(len(args.run_dirs), 'run dir')} is a "
+                 "usable run (see the reasons above); nothing written")
+    write(report, groups, args.out)
     print(f"wrote {args.out / 'report.md'} ({_count(len(groups), 'method')}, "
           f"{_count(sum(len(g) for g in groups.values()), 'run')})", file=sys.stderr)

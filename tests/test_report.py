@@ -206,3 +206,14 @@ def test_report_without_refs_has_no_forward_transfer(tmp_path, capsys):
     md = (tmp_path / "report" / "report.md").read_text()
     assert "## m (1 run)" in md and "forward transfer" not in md
     assert "(1 method, 1 run)" in capsys.readouterr().err
+
+
+def test_a_report_with_no_usable_run_fails_and_writes_nothing(tmp_path, capsys):
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "metrics.jsonl").write_text('{"kind": "eval"}\n')
+    with pytest.raises(SystemExit) as exit_:
+        main([str(broken), str(tmp_path / "missing"), "--out", str(tmp_path / "report")])
+    assert exit_.value.code not in (0, None) and "none of the 2 run dirs" in str(exit_.value.code)
+    assert not (tmp_path / "report").exists()
+    assert "skipped" in capsys.readouterr().err
