@@ -158,8 +158,8 @@ class Learner:
         return {k: torch.tensor(v, device=self.device) for k, v in batch.items()}
 
     def _train(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
-        autocast = self.config.precision == "bf16" and self.device.type == "cuda"
-        with torch.autocast("cuda", torch.bfloat16, enabled=autocast):
+        with torch.autocast(self.device.type, torch.bfloat16,
+                            enabled=self.config.precision == "bf16"):
             try:
                 return self.agent.update(batch)
             except FloatingPointError as e:

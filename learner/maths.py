@@ -147,7 +147,7 @@ def percentile_scale(returns: Tensor, low_high: Tensor | None, decay: float = 0.
     low_high [2] is the previous EMA of the (p_low, p_high) percentiles, or None to start the
     EMA at the current ones. Returns (scale = max(1, high - low) scalar, new low_high [2]).
     """
-    flat = returns.detach().reshape(-1)
+    flat = returns.detach().reshape(-1).float()  # quantile takes no bf16 (precision=bf16)
     quantiles = torch.tensor([p_low, p_high], dtype=flat.dtype, device=flat.device)
     current = torch.quantile(flat, quantiles)
     if low_high is None:

@@ -5,7 +5,7 @@ defaults:
   seed: 0
   method: ""               # a short label of the configuration for reports; "" derives one
   device: cpu              # cpu | cuda | cuda:N
-  precision: float32       # float32 | bf16 (autocast, CUDA only)
+  precision: float32       # float32 | bf16 (autocast on the device, CPU too)
   compile: false           # torch.compile the encoder and decoder (CUDA)
   algo: dreamerv2          # loss details: dreamerv2 | dreamerv3
   batch_size: 16

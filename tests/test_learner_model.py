@@ -18,7 +18,7 @@ from torch.nn import functional as F
 from learner.agent import Agent
 from learner.behavior import ActorCritic, Plan2Explore
 from learner.config import load
-from learner.maths import disagreement
+from learner.maths import disagreement, percentile_scale
 from learner.nets import obs_kind
 from learner.rssm import RSSM
 from learner.world_model import BATCH_FIELDS, WorldModel
@@ -688,3 +688,16 @@ def test_policy_agrees_with_observe_on_the_replay_layout():
         post, _ = rssm.observe(agent.world_model.encoder(obs), replay_action, is_first)
     assert bool((post["logits"].softmax(-1).amax(-1) == 1).all())  # deterministic posteriors
     torch.testing.assert_close(post["deter"], torch.stack(deters, 1), rtol=1e-5, atol=1e-6)
+
+
+def test_a_bf16_autocast_update_runs_on_the_cpu_with_return_normalisation():
+    """precision=bf16: torch.quantile refuses bf16 input, so the return scale's percentiles
+    are taken in float32; one CPU update exercises the path no GPU is needed for."""
+    agent = make_agent("vector", "dreamerv3")
+    batch = make_batch("vector", b=2, t=8)
+    with torch.autocast("cpu", torch.bfloat16):
+        out = agent.update(batch)
+    assert_finite_scalars(out)
+    returns = torch.randn(64).to(torch.bfloat16)
+    scale, low_high = percentile_scale(returns, None)
+    assert low_high.dtype == torch.float32 and scale >= 1.0
