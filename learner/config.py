@@ -149,4 +149,11 @@ def validate(config: Config) -> Config:
     for key, ok in checks.items():
         if not ok:
             raise ValueError(f"{key}: invalid value {_get(config, key)!r}")
+    # Workers stop max_lead env steps past what the updates account for, and the learner's
+    # next update needs batch_size x batch_length / train_ratio more: below that both wait.
+    per_update = config.batch_size * config.batch_length / config.train_ratio
+    if config.run.max_lead < per_update:
+        raise ValueError(f"run.max_lead: {config.run.max_lead} is below the {per_update:g} env "
+                         "steps one update needs (batch_size x batch_length / train_ratio); "
+                         "the workers would wait for the learner and the learner for them")
     return config

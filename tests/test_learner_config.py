@@ -31,6 +31,8 @@ def test_presets_apply_left_to_right_and_overrides_last():
     ([], ["behavior.slow_critic_every=0"], "behavior.slow_critic_every: invalid value 0"),
     ([], ["device=gpu"], "device: invalid value 'gpu'"),
     ([], ["seed=-1"], "seed: invalid value -1"),
+    ([], ["batch_size=16", "batch_length=50", "train_ratio=8", "run.max_lead=99"],
+     "run.max_lead: 99 is below the 100 env steps one update needs"),
 ])
 def test_bad_settings_name_the_key(presets, overrides, message):
     with pytest.raises(ValueError, match=message):
