@@ -23,6 +23,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import grpc
 import ray
 import yaml
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy, PlacementGroupSchedulingStrategy
@@ -200,12 +201,7 @@ class Run:
             for actor in [*self.workers, self.evaluator, self.learner]:
                 ray.kill(actor, no_restart=True)
         if self.replay is not None:
-            try:
-                self.log.write({"kind": "status", "env_step": self._env_steps(), "event": event})
-                if self.server is not None:
-                    self.replay.checkpoint()
-            finally:
-                self.replay.close()
+            self._stop_replay(event)
         if self.server is not None and self.server.poll() is None:
             self.server.terminate()
             self.server.wait(60)
@@ -213,6 +209,23 @@ class Run:
             ray.shutdown()
         self.log.close()
         self.log = None
+
+    def _stop_replay(self, event: str) -> None:
+        """The status record and a replay checkpoint; a replay server that is gone (the
+        reason the run may be failing) costs the checkpoint, never the rest of `stop`."""
+        try:
+            env_step = self._env_steps()
+        except grpc.RpcError as e:
+            env_step = self.env_steps  # the last count the server gave
+            log.warning("replay server unreachable while stopping: %s", e.code().name)
+        self.log.write({"kind": "status", "env_step": env_step, "event": event})
+        try:
+            if self.server is not None and env_step is not None:
+                self.replay.checkpoint()
+        except grpc.RpcError as e:
+            log.warning("replay checkpoint failed while stopping: %s", e.code().name)
+        finally:
+            self.replay.close()
 
     # ----- the loop
 
@@ -395,8 +408,9 @@ def _ready(ref) -> bool:
 def cause(error: Exception) -> str:
     """The innermost message of a Ray error, without the remote traceback."""
     cause = getattr(error, "cause", None)
-    if isinstance(cause, BaseException):
-        return f"{type(cause).__name__}: {cause}"
+    if isinstance(cause, BaseException):  # one line: a cause Ray could not pickle carries a
+        lines = str(cause).strip().splitlines()  # traceback after its first line
+        return f"{type(cause).__name__}: {lines[0] if lines else ''}"
     return str(error).strip().splitlines()[-1] if str(error).strip() else type(error).__name__
 
 

@@ -209,3 +209,25 @@ def test_bad_config_and_unreachable_replay_server_are_one_clear_message(tmp_path
         assert result.returncode != 0 and message in result.stderr, result.stderr
         assert "Traceback" not in result.stderr
         assert not (tmp_path / "run" / "metrics.jsonl").exists()  # nothing was started
+
+
+def test_a_replay_server_that_dies_mid_run_ends_it_in_one_line_with_a_failed_record(tmp_path):
+    """stop() used to query the dead server inside its `finally` and raise a traceback, which
+    skipped Ray's shutdown, the log's close and the `failed` record."""
+    run_dir = tmp_path / "run"
+    with open(tmp_path / "train.log", "w") as out:
+        proc = train(run_dir, out)
+        try:
+            wait_for(run_dir, evaluated(0), proc)
+            server = subprocess.run(["pgrep", "-f", "--", f"--data-dir {run_dir / 'replay'}"],
+                                    capture_output=True, text=True).stdout.split()
+            assert len(server) == 1, server
+            os.kill(int(server[0]), signal.SIGKILL)
+            assert proc.wait(180) != 0
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+    log = (tmp_path / "train.log").read_text()
+    assert "Traceback" not in log, log[-3000:]
+    assert log.strip().splitlines()[-1].startswith("cdreamer: error: replay server"), log[-2000:]
+    assert records(run_dir, "status")[-1]["event"] == "failed"
