@@ -198,6 +198,12 @@ class Run:
             except (ray.exceptions.RayError, TimeoutError) as e:
                 if self.status:
                     log.warning("learner did not stop cleanly: %s", cause(e))
+            # Closed first: a killed worker leaves its environments' temp dirs (NLE's) behind.
+            closing = [actor.close.remote() for actor in [*self.workers, self.evaluator]]
+            try:
+                ray.get(closing, timeout=10)
+            except (ray.exceptions.RayError, TimeoutError) as e:
+                log.warning("actors did not close cleanly: %s", cause(e))
             for actor in [*self.workers, self.evaluator, self.learner]:
                 ray.kill(actor, no_restart=True)
         if self.replay is not None:
