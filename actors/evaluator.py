@@ -50,7 +50,7 @@ class Evaluator:
         while not done.all():
             obs = torch.as_tensor(np.stack([s["obs"] for s in steps]))
             is_first = torch.as_tensor(np.array([s["is_first"] for s in steps]))
-            state, action = self.policy(state, obs, is_first, sample=False)
+            state, action = self.policy(state, obs, is_first, evaluate=True)
             for i, env in enumerate(envs):
                 if done[i]:
                     continue  # its last step is fed again; the action is ignored

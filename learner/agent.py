@@ -16,14 +16,20 @@ from learner.world_model import WorldModel
 class Policy(nn.Module):
     """policy(state, obs, is_first) -> (state, action); state = (latent, previous action).
 
-    With Plan2Explore it also carries the ensemble, so an actor can score each finished
-    episode once for uncertainty sampling (`score`)."""
+    `actor` collects (samples); `evaluate=True` acts greedily with `task_actor`, the one
+    trained on the task reward: the same actor unless Plan2Explore has its own
+    (`plan2explore.separate_policies`), as DreamerV2's policy() in train and eval mode. With
+    Plan2Explore it also carries the ensemble, so an actor can score each finished episode
+    once for uncertainty sampling (`score`)."""
 
     def __init__(self, world_model: WorldModel, actor_critic: ActorCritic,
-                 ensemble: Plan2Explore | None = None):
+                 ensemble: Plan2Explore | None = None, task_actor_critic: ActorCritic | None = None):
         super().__init__()
         self.encoder, self.rssm = world_model.encoder, world_model.rssm
         self.actor, self.ensemble = actor_critic.actor, ensemble  # no critics: acting needs none
+        self.own_task_actor = task_actor_critic is not None and task_actor_critic is not actor_critic
+        if self.own_task_actor:
+            self.task_actor = task_actor_critic.actor
         self.mix, self.action_dim = actor_critic.mix, actor_critic.action_dim
 
     def initial(self, batch: int) -> tuple[dict, torch.Tensor]:
@@ -31,14 +37,16 @@ class Policy(nn.Module):
         return latent, torch.zeros(batch, self.action_dim, device=latent["deter"].device)
 
     @torch.inference_mode()
-    def forward(self, state, obs: torch.Tensor, is_first: torch.Tensor, sample: bool = True):
-        """obs [N, ...], is_first [N] -> (new state, one-hot action [N, A])."""
+    def forward(self, state, obs: torch.Tensor, is_first: torch.Tensor, evaluate: bool = False):
+        """obs [N, ...], is_first [N] -> (new state, one-hot action [N, A]): sampled from the
+        collecting actor, or with `evaluate` the task actor's most likely action."""
         latent, prev_action = state
         keep = (~is_first.bool()).float().unsqueeze(-1)
         latent = {"deter": latent["deter"] * keep, "stoch": latent["stoch"] * keep.unsqueeze(-1)}
         prior = self.rssm.img_step(latent, self.rssm.img_in_action(prev_action * keep), sample=False)
         post = self.rssm.obs_step(prior, self.rssm.obs_embed(self.encoder(obs)))
-        action = choose(unimix(self.actor(self.rssm.feat(post)), self.mix), sample)
+        actor = self.task_actor if evaluate and self.own_task_actor else self.actor
+        action = choose(unimix(actor(self.rssm.feat(post)), self.mix), sample=not evaluate)
         return (post, action), action
 
     def load_acting_weights(self, state: dict[str, torch.Tensor]) -> None:
@@ -57,6 +65,15 @@ class Policy(nn.Module):
         post, _ = self.rssm.observe(self.encoder(obs[None]), action[None].float(), is_first[None])
         feat = self.rssm.feat(post)[0]
         return float(disagreement(self.ensemble(feat[:-1], action[1:].float())).mean())
+
+
+def sequence_starts(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The batch with every sequence's first step marked is_first [B, T]: a sequence sampled
+    from mid-episode starts from the zero state, so its first action (which led from a state
+    the sequence does not hold) is zeroed too, as at an episode start (sheeprl's rule)."""
+    is_first = batch["is_first"].clone()
+    is_first[:, 0] = True
+    return {**batch, "is_first": is_first}
 
 
 def _adam(params, lr: float, eps: float) -> torch.optim.Adam:
@@ -93,7 +110,8 @@ class Agent(nn.Module):
         return self.explore_behavior or self.task_behavior
 
     def policy(self) -> Policy:
-        return Policy(self.world_model, self.acting_behavior(), self.explore)
+        """Acting weights for both roles: workers collect with it, the evaluator evaluates."""
+        return Policy(self.world_model, self.acting_behavior(), self.explore, self.task_behavior)
 
     def num_parameters(self) -> dict[str, int]:
         parts = {"world_model": self.world_model, "task_behavior": self.task_behavior,
@@ -104,6 +122,7 @@ class Agent(nn.Module):
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         """One training step on a replay batch; returns its metrics."""
+        batch = sequence_starts(batch)
         metrics = {}
         wm_loss, wm_metrics, post = self.world_model.loss(batch)
         wm_loss = wm_loss + self._l2("world_model.")

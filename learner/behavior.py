@@ -12,7 +12,7 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from learner.maths import disagreement, lambda_return, percentile_scale, unimix
+from learner.maths import disagreement, imagined_targets, percentile_scale, unimix
 from learner.nets import mlp
 from learner.world_model import ScalarHead, WorldModel
 
@@ -27,10 +27,9 @@ class ActorCritic(nn.Module):
     def __init__(self, feat_dim: int, action_dim: int, config):
         super().__init__()
         model, self.cfg = config.model, config.behavior
-        self.v3 = config.algo == "dreamerv3"
         self.mix, self.action_dim = model.unimix, action_dim
         self.actor = mlp(feat_dim, action_dim, model.units, model.layers, model.norm, model.act)
-        self.critic = ScalarHead(feat_dim, model, twohot=self.v3)
+        self.critic = ScalarHead(feat_dim, model, self.cfg.critic_head)
         self.slow_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.register_buffer("return_range", torch.zeros(2))
         self.register_buffer("updates", torch.zeros((), dtype=torch.long))
@@ -49,29 +48,32 @@ class ActorCritic(nn.Module):
         actions [H+1, N, A]) -> [H+1, N]. The world model is not updated here: imagination
         runs without gradients (REINFORCE needs none through the dynamics).
         """
-        horizon, discount = self.cfg.horizon, self.cfg.discount
+        cfg = self.cfg
         with torch.no_grad():
-            states, actions = world_model.rssm.imagine(self.act, start, horizon)
+            states, actions = world_model.rssm.imagine(self.act, start, cfg.horizon)
             feat = world_model.rssm.feat(states)
             reward = reward_fn(feat, actions)
-            cont = discount * world_model.cont(feat)
-            cont[0] = discount * start_cont
-            value = self.slow_critic(feat)
-            returns = lambda_return(reward, cont, value, self.cfg.lam)  # [H, N]
-            # weight[t]: discount^t times the chance that s_0..s_t are all non-terminal
-            # (DreamerV3's); a terminal start state gets weight 0 throughout.
-            weight = torch.cumprod(cont[:horizon], 0) / discount
-            advantage = returns - value[:-1]
-            if self.cfg.return_norm:
+            cont = cfg.discount * world_model.cont(feat)
+            cont[0] = cfg.discount * start_cont
+            value = (self.slow_critic if cfg.critic_target == "slow" else self.critic)(feat)
+            returns, target, weight = imagined_targets(reward, cont, value, cfg.lam, cfg.discount,
+                                                       cfg.returns)
+            steps = target.shape[0]  # the actor's steps: H (returns=next) or H - 1 (arrival)
+            advantage = target - value[:steps]
+            if cfg.return_norm:
                 first = not bool(self.return_range.any())
                 scale, new_range = percentile_scale(returns, None if first else self.return_range)
                 self.return_range.copy_(new_range)
                 advantage = advantage / scale
-        logp_all = self.logits(feat[:-1]).log_softmax(-1)
-        logp = (logp_all * actions[:-1]).sum(-1)
+            slow_value = self.slow_critic(feat[:-1]) if cfg.slowreg else None
+        logp_all = self.logits(feat[:steps]).log_softmax(-1)
+        logp = (logp_all * actions[:steps]).sum(-1)
         entropy = -(logp_all.exp() * logp_all).sum(-1)
-        actor_loss = -(weight * (logp * advantage + self.cfg.entropy * entropy)).mean()
-        critic_loss = (weight * self.critic.loss(feat[:-1], returns)).mean()
+        actor_loss = -(weight[:steps] * (logp * advantage + cfg.entropy * entropy)).mean()
+        critic_loss = self.critic.loss(feat[:-1], returns)
+        if slow_value is not None:
+            critic_loss = critic_loss + cfg.slowreg * self.critic.loss(feat[:-1], slow_value)
+        critic_loss = (weight[:-1] * critic_loss).mean()
         metrics = {"imagined_return": returns[0].mean(), "imagined_reward": reward[1:].mean(),
                    "actor_entropy": entropy.mean(), "advantage": advantage.mean()}
         return actor_loss, critic_loss, metrics
@@ -112,11 +114,13 @@ class Plan2Explore(nn.Module):
 
     def __init__(self, feat_dim: int, action_dim: int, target_dim: int, config):
         super().__init__()
-        k, units = config.plan2explore.ensemble, config.model.units
+        p2e = config.plan2explore
+        k, units = p2e.ensemble, p2e.units
         act = nn.ELU if config.model.act == "elu" else nn.SiLU
-        self.net = nn.Sequential(EnsembleLinear(k, feat_dim + action_dim, units, True), act(),
-                                 EnsembleLinear(k, units, units), act(),
-                                 EnsembleLinear(k, units, target_dim))
+        layers = [EnsembleLinear(k, feat_dim + action_dim, units, True), act()]
+        for _ in range(p2e.layers - 1):
+            layers += [EnsembleLinear(k, units, units), act()]
+        self.net = nn.Sequential(*layers, EnsembleLinear(k, units, target_dim))
         self.members = k
 
     def forward(self, feat: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -127,14 +131,16 @@ class Plan2Explore(nn.Module):
 
     def loss(self, post: dict[str, torch.Tensor], action: torch.Tensor, mask: torch.Tensor,
              feat_fn: Callable) -> torch.Tensor:
-        """MSE of predicting stoch[t+1] from (feat[t], action[t+1]) on [B, T] posteriors;
+        """Predicting stoch[t+1] from (feat[t], action[t+1]) on [B, T] posteriors: each
+        member's -log N(target; prediction, 1) up to a constant (0.5 x squared error summed
+        over dims), averaged over steps and summed over members, as DreamerV2's ensemble.
         mask [B, T] bool marks the steps t+1 that may be predicted (valid, not a reset)."""
         feat = feat_fn(post).detach()
         target = post["stoch"].flatten(-2).detach()
         pred = self(feat[:, :-1], action[:, 1:])
-        error = (pred - target[:, 1:]).pow(2).mean(-1)  # [K, B, T-1]
+        error = 0.5 * (pred - target[:, 1:]).pow(2).sum(-1)  # [K, B, T-1]
         both = mask[:, 1:].float().unsqueeze(0)
-        return (error * both).sum() / (both.sum() * self.members).clamp(min=1)
+        return (error * both).sum() / both.sum().clamp(min=1)
 
     def intrinsic(self, feat: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Intrinsic reward [H+1, N] for arriving at each imagined state (0 at the start)."""

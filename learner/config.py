@@ -84,15 +84,25 @@ def parse_override(text: str) -> dict:
     return value
 
 
+def _apply(data: dict, table: dict, name: str, using: tuple[str, ...] = ()) -> None:
+    """Merges preset `name` onto data: first the presets it starts from (`presets: [...]`)."""
+    if name not in table or name == "defaults":
+        choices = sorted(k for k in table if k != "defaults")
+        raise ValueError(f"preset {name!r}: unknown; choose from {choices}")
+    if name in using:
+        raise ValueError(f"preset {name!r}: starts from itself ({' -> '.join(using + (name,))})")
+    preset = dict(table[name])
+    for base in preset.pop("presets", []):
+        _apply(data, table, base, using + (name,))
+    _merge(data, preset, "")
+
+
 def load(presets: Iterable[str] = (), overrides: Iterable[str] = (),
          path: Path = PRESETS) -> Config:
     table = yaml.safe_load(path.read_text())
     data = table["defaults"]
     for name in presets:
-        if name not in table or name == "defaults":
-            choices = sorted(k for k in table if k != "defaults")
-            raise ValueError(f"preset {name!r}: unknown; choose from {choices}")
-        _merge(data, table[name], "")
+        _apply(data, table, name)
     for text in overrides:
         _merge(data, parse_override(text), "")
     return validate(Config(data))
@@ -114,9 +124,11 @@ POSITIVE = (
     "replay.capacity_steps", "eval.every", "eval.episodes", "run.learner_cpus",
     *(f"run.{k}" for k in ("cycles", "time_limit", "actors", "envs_per_actor", "chunk_steps",
                             "max_lead")),
-    *(f"model.{k}" for k in ("deter", "stoch", "classes", "units", "layers", "cnn_depth",
-                              "embed", "grid_embed", "grid_values")),
+    *(f"model.{k}" for k in ("deter", "stoch", "classes", "hidden", "units", "layers",
+                              "cnn_depth", "embed", "grid_embed", "grid_values")),
+    "plan2explore.layers", "plan2explore.units",
 )
+HEAD_OUTPUTS = ("mse", "symlog_twohot")
 
 
 def _get(config: Config, key: str):
@@ -134,6 +146,14 @@ def validate(config: Config) -> Config:
         "batch_length": config.batch_length > 1,
         "model.act": config.model.act in ("elu", "silu"),
         "model.unimix": 0 <= config.model.unimix < 1,
+        "world_model.kl": config.world_model.kl in ("balance", "free_bits"),
+        "world_model.recon": config.world_model.recon in ("gaussian", "mse"),
+        "world_model.reward_head": config.world_model.reward_head in HEAD_OUTPUTS,
+        "world_model.reward_clip": config.world_model.reward_clip in ("tanh", "identity"),
+        "behavior.critic_head": config.behavior.critic_head in HEAD_OUTPUTS,
+        "behavior.critic_target": config.behavior.critic_target in ("slow", "fast"),
+        "behavior.slowreg": config.behavior.slowreg >= 0,
+        "behavior.returns": config.behavior.returns in ("arrival", "next"),
         "behavior.discount": 0 < config.behavior.discount <= 1,
         "behavior.lam": 0 <= config.behavior.lam <= 1,
         "behavior.slow_critic_mix": 0 < config.behavior.slow_critic_mix <= 1,

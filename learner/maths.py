@@ -94,9 +94,9 @@ def masked_mean(x: Tensor, mask: Tensor | None = None) -> Tensor:
     return x.mean() if mask is None else (x * mask).sum() / mask.sum().clamp(min=1)
 
 
-def kl_loss_v2(post_logits: Tensor, prior_logits: Tensor, balance: float = 0.8,
+def kl_balanced(post_logits: Tensor, prior_logits: Tensor, balance: float = 0.8,
                free: float = 0.0, mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    """DreamerV2 balanced KL loss of post/prior logits [*, S, C].
+    """Balanced KL loss (DreamerV2's) of post/prior logits [*, S, C].
 
     loss = balance * max(free, mean KL(sg(post) || prior))
          + (1 - balance) * max(free, mean KL(post || sg(prior))).
@@ -108,10 +108,10 @@ def kl_loss_v2(post_logits: Tensor, prior_logits: Tensor, balance: float = 0.8,
     return balance * dyn + (1 - balance) * rep, kl
 
 
-def kl_loss_v3(post_logits: Tensor, prior_logits: Tensor, free: float = 1.0,
+def kl_free_bits(post_logits: Tensor, prior_logits: Tensor, free: float = 1.0,
                dyn_scale: float = 0.5, rep_scale: float = 0.1, mask: Tensor | None = None
                ) -> tuple[Tensor, Tensor]:
-    """DreamerV3 KL loss of post/prior logits [*, S, C] with free bits per element of [*].
+    """KL loss with free bits per element of [*] (DreamerV3's), of post/prior logits [*, S, C].
 
     loss = mean(dyn_scale * max(free, KL(sg(post) || prior))
               + rep_scale * max(free, KL(post || sg(prior)))).
@@ -138,6 +138,29 @@ def lambda_return(reward: Tensor, cont: Tensor, value: Tensor, lam: float) -> Te
         last = reward[t + 1] + cont[t + 1] * ((1 - lam) * value[t + 1] + lam * last)
         returns.append(last)
     return torch.stack(returns[::-1])
+
+
+def imagined_targets(reward: Tensor, cont: Tensor, value: Tensor, lam: float, discount: float,
+                     form: str = "next") -> tuple[Tensor, Tensor, Tensor]:
+    """(critic targets [H], the actor's targets [H or H-1], loss weights [H+1]) from imagined
+    reward, cont, value [H+1, N] (reward[t], cont[t] belong to arriving at s_t).
+
+    next (DreamerV3): R_t = r_t+1 + c_t+1 ((1 - lam) v_t+1 + lam R_t+1); the actor's step t
+    pairs R_t with v_t; weight_t = c_0 ... c_t / discount.
+    arrival (DreamerV2, `common.lambda_return` and `ActorCritic.actor_loss`): R_t = r_t + c_t
+    ((1 - lam) v_t+1 + lam R_t+1), so R_t counts the reward of arriving at s_t, and the actor's
+    step t (t < H-1) pairs R_t+1 with v_t; weight_t = c_0 ... c_t-1.
+    """
+    assert form in ("next", "arrival"), form
+    if form == "next":
+        returns = lambda_return(reward, cont, value, lam)
+        weight = torch.cumprod(cont, 0) / discount
+        return returns, returns, weight
+    # lambda_return reads reward and cont one step ahead: shifted, they are read at t.
+    shift = lambda x: torch.cat([torch.zeros_like(x[:1]), x[:-1]])
+    returns = lambda_return(shift(reward), shift(cont), value, lam)
+    weight = torch.cumprod(torch.cat([torch.ones_like(cont[:1]), cont[:-1]]), 0)
+    return returns, returns[1:], weight
 
 
 def percentile_scale(returns: Tensor, low_high: Tensor | None, decay: float = 0.99,

@@ -113,10 +113,12 @@ class ImageDecoder(nn.Module):
         x = self.convs(x.contiguous(memory_format=torch.channels_last))
         return x.permute(0, 2, 3, 1).reshape(*lead, *self.shape)  # NHWC memory: a view
 
+    squared_error = True  # the world model scales it (world_model.recon)
+
     def loss(self, feat: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        """Per step: -log N(obs; mean, 1) up to a constant, summed over pixels -> [*]."""
+        """Per step: the squared error summed over pixels -> [*]."""
         target = obs.float() / 255.0 - 0.5
-        return 0.5 * (self(feat) - target).pow(2).flatten(-3).sum(-1)
+        return (self(feat) - target).pow(2).flatten(-3).sum(-1)
 
 
 class GridEncoder(nn.Module):
@@ -147,6 +149,8 @@ class GridEncoder(nn.Module):
 class GridDecoder(nn.Module):
     """Per-cell categorical logits; the loss is the cross-entropy summed over cells."""
 
+    squared_error = False
+
     def __init__(self, feat: int, shape: tuple[int, ...], values: int, units: int, layers: int,
                  norm: bool, act: str):
         super().__init__()
@@ -174,6 +178,8 @@ class VectorEncoder(nn.Module):
 
 
 class VectorDecoder(nn.Module):
+    squared_error = True
+
     def __init__(self, feat: int, dim: int, units: int, layers: int, norm: bool, act: str):
         super().__init__()
         self.net = mlp(feat, dim, units, layers, norm, act)
@@ -182,7 +188,8 @@ class VectorDecoder(nn.Module):
         return self.net(feat)
 
     def loss(self, feat: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        return 0.5 * (self(feat) - symlog(obs.float())).pow(2).sum(-1)
+        """Per step: the squared error in symlog space, summed over dims -> [*]."""
+        return (self(feat) - symlog(obs.float())).pow(2).sum(-1)
 
 
 def make_encoder_decoder(shape, dtype, feat_dim, model) -> tuple[nn.Module, nn.Module]:

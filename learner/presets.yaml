@@ -1,5 +1,6 @@
 # A run's settings: `defaults`, then named presets applied left to right, then dotted
-# overrides (`--set behavior.horizon=10`). A preset may only set keys that `defaults` has.
+# overrides (`--set behavior.horizon=10`). A preset may only set keys that `defaults` has, and
+# may start from others (`presets: [dreamerv3, tiny]`, applied first, in order).
 # The learner reads the model/loss sections; `cdreamer train` reads `run`, `replay` and `eval`.
 defaults:
   seed: 0
@@ -7,7 +8,8 @@ defaults:
   device: cpu              # cpu | cuda | cuda:N
   precision: float32       # float32 | bf16 (autocast on the device, CPU too)
   compile: false           # torch.compile the encoder and decoder (CUDA)
-  algo: dreamerv2          # loss details: dreamerv2 | dreamerv3
+  algo: dreamerv2          # dreamerv2 | dreamerv3: the run label's name for the loss settings below;
+                           # the presets of these names set it with them (alone it changes no loss)
   batch_size: 16
   batch_length: 50
   train_ratio: 80.0        # replayed steps per inserted env step (paper: 16 x 50 per 10 steps)
@@ -18,6 +20,7 @@ defaults:
     units: 400             # dense hidden units
     layers: 4              # MLP layers of every head
     cnn_depth: 48
+    hidden: 1024           # RSSM hidden width (DreamerV2's rssm.hidden; the size presets set their dense width)
     embed: 1024            # symbolic encoder output size
     grid_embed: 16         # embedding size per categorical grid cell value
     grid_values: 16        # grid cell values are 0 .. grid_values-1 (Minigrid ids are < 11)
@@ -28,11 +31,16 @@ defaults:
     lr: 1.0e-4
     eps: 1.0e-5
     clip: 100.0
+    kl: balance            # balance: kl_balance x dyn + (1 - kl_balance) x rep, free nats on the batch mean
+                           # free_bits: kl_dyn x dyn + kl_rep x rep, free nats per step
     kl_scale: 1.0
-    kl_balance: 0.8        # dreamerv2
-    kl_free: 0.0           # dreamerv2: free nats on the batch mean; dreamerv3: free bits
-    kl_dyn: 0.5            # dreamerv3
-    kl_rep: 0.1            # dreamerv3
+    kl_balance: 0.8        # kl=balance
+    kl_free: 0.0           # the free nats of either
+    kl_dyn: 0.5            # kl=free_bits
+    kl_rep: 0.1            # kl=free_bits
+    recon: gaussian        # vector and image decoders: gaussian 0.5 x sum of squares (-log N(x; mean, 1)) | mse: sum of squares
+    reward_head: mse       # mse (0.5 x squared error) | symlog_twohot (255 bins, zero-initialised output)
+    reward_clip: tanh      # reward targets: tanh | identity
     reward_scale: 1.0
     cont_scale: 1.0
     recon_only: false      # only the decoder shapes the RSSM; no continue head
@@ -45,12 +53,19 @@ defaults:
     eps: 1.0e-5
     clip: 100.0
     entropy: 2.0e-3
+    critic_head: mse        # mse | symlog_twohot, as world_model.reward_head
+    critic_target: slow     # the critic that gives returns and baselines: slow (DreamerV2's target network) | fast (DreamerV3)
+    slowreg: 0.0            # weight of the critic's loss towards the slow critic's prediction (DreamerV3: 1.0)
+    returns: arrival        # arrival: R_t = r_t + c_t((1-lam) v_t+1 + lam R_t+1), the actor pairs R_t+1 with v_t (DreamerV2)
+                            # next: R_t = r_t+1 + c_t+1((1-lam) v_t+1 + lam R_t+1), paired with v_t (DreamerV3); docs/learner.md
     slow_critic_every: 100  # updates between slow-critic updates
     slow_critic_mix: 1.0    # 1: hard copy (dreamerv2); 0.02: EMA (dreamerv3)
-    return_norm: false      # dreamerv3: divide advantages by max(1, P95 - P5) of returns
+    return_norm: false      # divide advantages by max(1, P95 - P5) of returns (DreamerV3)
   plan2explore:
     enabled: false
     ensemble: 10
+    layers: 4              # hidden layers of each ensemble member (DreamerV2's expl_head: 4 x 400)
+    units: 400
     lr: 3.0e-4
     intrinsic: 0.9         # reward = intrinsic * r_i + extrinsic * r_e
     extrinsic: 0.9
@@ -95,8 +110,13 @@ dreamerv3:
   algo: dreamerv3
   batch_length: 64
   model: {act: silu, unimix: 0.01}
-  world_model: {kl_free: 1.0, lr: 1.0e-4, eps: 1.0e-8, clip: 1000.0}
+  world_model: {kl: free_bits, kl_free: 1.0, recon: mse, reward_head: symlog_twohot,
+                reward_clip: identity, lr: 1.0e-4, eps: 1.0e-8, clip: 1000.0}
   behavior:
+    critic_head: symlog_twohot
+    critic_target: fast
+    slowreg: 1.0
+    returns: next
     discount: 0.997
     actor_lr: 3.0e-5
     critic_lr: 3.0e-5
@@ -107,16 +127,17 @@ dreamerv3:
     return_norm: true
 
 # Sizes. XS/S/M have DreamerV3's GRU, dense and CNN widths (all 32 x 32 latents).
-tiny: &tiny
+tiny:
   batch_size: 4
   batch_length: 16
-  model: {deter: 128, units: 128, layers: 2, cnn_depth: 8, embed: 128, grid_embed: 8}
+  model: {deter: 128, hidden: 128, units: 128, layers: 2, cnn_depth: 8, embed: 128, grid_embed: 8}
+  plan2explore: {layers: 2, units: 128}
 XS:
-  model: {deter: 256, units: 256, layers: 1, cnn_depth: 24, embed: 256}
+  model: {deter: 256, hidden: 256, units: 256, layers: 1, cnn_depth: 24, embed: 256}
 S:
-  model: {deter: 512, units: 512, layers: 2, cnn_depth: 32, embed: 512}
+  model: {deter: 512, hidden: 512, units: 512, layers: 2, cnn_depth: 32, embed: 512}
 M:
-  model: {deter: 1024, units: 640, layers: 3, cnn_depth: 48, embed: 640}
+  model: {deter: 1024, hidden: 640, units: 640, layers: 3, cnn_depth: 48, embed: 640}
 
 # The paper's MiniHack settings (LayerNorm everywhere was already the default).
 minihack:
@@ -157,14 +178,11 @@ minihack8:
 # greedy success fell below random); capacity 20k, below one crossing's steps, so FIFO holds
 # no DoorKey data for the last 50k steps.
 minigrid3-cpu:
-  <<: *tiny
-  algo: dreamerv3
+  presets: [dreamerv3, tiny]
   batch_length: 16
-  model: {deter: 128, units: 128, layers: 2, cnn_depth: 8, embed: 128, grid_embed: 8,
-          stoch: 16, classes: 16, act: silu, unimix: 0.01}
-  world_model: {kl_free: 1.0, lr: 3.0e-4, eps: 1.0e-8, clip: 1000.0}
-  behavior: {discount: 0.99, actor_lr: 1.0e-4, critic_lr: 1.0e-4, entropy: 3.0e-3,
-             slow_critic_every: 1, slow_critic_mix: 0.02, return_norm: true}
+  model: {stoch: 16, classes: 16}
+  world_model: {lr: 3.0e-4}
+  behavior: {discount: 0.99, actor_lr: 1.0e-4, critic_lr: 1.0e-4, entropy: 3.0e-3}
   train_ratio: 8.0
   run: {tasks: [MiniGrid-DoorKey-5x5-v0, MiniGrid-SimpleCrossingS5N1, MiniGrid-LavaCrossingS5N1],
         steps_per_task: [50000, 35000, 35000], obs_mode: symbolic, envs_per_actor: 4,
@@ -172,7 +190,7 @@ minigrid3-cpu:
   replay: {capacity_steps: 20000, prefill: 1000, fsync: false}
   eval: {every: 5000, episodes: 10}
 minihack4-cpu:
-  <<: *tiny
+  presets: [tiny]
   behavior: {actor_lr: 1.0e-4, critic_lr: 1.0e-4}
   run: {tasks: [minihack4], steps_per_task: [30000], obs_mode: symbolic, envs_per_actor: 2}
   replay: {capacity_steps: 100000, prefill: 2000, fsync: false}

@@ -19,7 +19,7 @@ from learner.nets import ACTIVATIONS, LayerNormGRU, dense
 class RSSM(nn.Module):
     def __init__(self, action_dim: int, embed_dim: int, model):
         super().__init__()
-        d, s, c, u = model.deter, model.stoch, model.classes, model.units
+        d, s, c, u = model.deter, model.stoch, model.classes, model.hidden
         self.deter, self.stoch, self.classes, self.mix = d, s, c, model.unimix
         norm, act = model.norm, model.act
         # Inputs are split into per-source linears so the parts that do not depend on the

@@ -1,4 +1,5 @@
-"""Encoder, RSSM, decoder and reward/continue heads, with the two presets' loss details.
+"""Encoder, RSSM, decoder and reward/continue heads; each head's output and loss is a setting
+(`world_model.kl`, `recon`, `reward_head`, `reward_clip`), the presets pick them.
 
 Batch (from the replay server): obs [B, T, ...], action [B, T, A] one-hot, reward [B, T],
 is_first / is_terminal [B, T] bool, valid [B, T] bool (false on padding).
@@ -8,7 +9,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from learner.maths import (kl_loss_v2, kl_loss_v3, masked_mean, symexp, symlog, twohot_bins,
+from learner.maths import (kl_balanced, kl_free_bits, masked_mean, symexp, symlog, twohot_bins,
                            twohot_loss, twohot_mean)
 from learner.nets import make_encoder_decoder, mlp
 from learner.rssm import RSSM
@@ -17,11 +18,13 @@ BATCH_FIELDS = ("obs", "action", "reward", "is_first", "is_terminal")
 
 
 class ScalarHead(nn.Module):
-    """An MLP predicting a scalar: MSE (dreamerv2) or twohot over symlog bins (dreamerv3)."""
+    """An MLP predicting a scalar. output "mse": the value, loss 0.5 x squared error (a unit
+    Gaussian's NLL); "symlog_twohot": 255 logits over symlog bins, zero-initialised, loss the
+    cross-entropy against the two-hot target."""
 
-    def __init__(self, feat: int, model, twohot: bool):
+    def __init__(self, feat: int, model, output: str):
         super().__init__()
-        self.twohot = twohot
+        self.twohot = twohot = output == "symlog_twohot"
         self.net = mlp(feat, 255 if twohot else 1, model.units, model.layers, model.norm,
                        model.act, zero_out=twohot)
         if twohot:
@@ -44,17 +47,18 @@ class WorldModel(nn.Module):
     def __init__(self, obs_shape: tuple[int, ...], obs_dtype: str, action_dim: int, config):
         super().__init__()
         model, self.cfg = config.model, config.world_model
-        self.v3 = config.algo == "dreamerv3"
         feat = model.deter + model.stoch * model.classes
         self.encoder, self.decoder = make_encoder_decoder(obs_shape, obs_dtype, feat, model)
         self.rssm = RSSM(action_dim, self.encoder.out_dim, model)
-        self.reward_head = ScalarHead(feat, model, twohot=self.v3)
+        self.reward_head = ScalarHead(feat, model, self.cfg.reward_head)
+        # The squared-error decoders' scale: 0.5 makes it -log N(x; mean, 1) up to a constant.
+        self.recon_scale = 0.5 if self.cfg.recon == "gaussian" else 1.0
         self.cont_head = None if self.cfg.recon_only else mlp(
             feat, 1, model.units, model.layers, model.norm, model.act)
         self.obs_shape, self.obs_dtype, self.action_dim = tuple(obs_shape), obs_dtype, action_dim
 
     def reward_target(self, reward: torch.Tensor) -> torch.Tensor:
-        return reward if self.v3 else torch.tanh(reward)  # dreamerv2 clips rewards with tanh
+        return torch.tanh(reward) if self.cfg.reward_clip == "tanh" else reward
 
     def cont(self, feat: torch.Tensor) -> torch.Tensor:
         """Probability that the state is not terminal, [*]."""
@@ -93,6 +97,8 @@ class WorldModel(nn.Module):
         post, prior = self.rssm.observe(embed, batch["action"].float(), batch["is_first"], state)
         feat = self.rssm.feat(post)
         recon = masked_mean(self.decoder.loss(feat, batch["obs"]), mask)
+        if self.decoder.squared_error:
+            recon = self.recon_scale * recon
         head_feat = feat.detach() if self.cfg.recon_only else feat
         reward = masked_mean(self.reward_head.loss(
             head_feat, self.reward_target(batch["reward"].float())), mask)
@@ -104,11 +110,11 @@ class WorldModel(nn.Module):
                 self.cont_head(feat).squeeze(-1), target, reduction="none"), mask)
             loss = loss + self.cfg.cont_scale * cont
             metrics["cont_loss"] = cont
-        if self.v3:
-            kl_loss, kl = kl_loss_v3(post["logits"], prior["logits"], self.cfg.kl_free,
+        if self.cfg.kl == "free_bits":
+            kl_loss, kl = kl_free_bits(post["logits"], prior["logits"], self.cfg.kl_free,
                                      self.cfg.kl_dyn, self.cfg.kl_rep, mask=mask)
         else:
-            kl_loss, kl = kl_loss_v2(post["logits"], prior["logits"], self.cfg.kl_balance,
+            kl_loss, kl = kl_balanced(post["logits"], prior["logits"], self.cfg.kl_balance,
                                      self.cfg.kl_free, mask=mask)
         loss = loss + self.cfg.kl_scale * kl_loss
         metrics.update(kl_loss=kl_loss, kl=masked_mean(kl, mask),

@@ -81,7 +81,7 @@ def test_reward_is_predicted_where_earned_and_the_imagined_policy_walks_right():
     pos, reached = 0, False
     for t in range(LIMIT):
         obs = torch.as_tensor(np.eye(CELLS, dtype=np.float32)[pos])[None]
-        state, action = policy(state, obs, torch.tensor([t == 0]), sample=False)
+        state, action = policy(state, obs, torch.tensor([t == 0]), evaluate=True)
         pos = min(max(pos + (1 if int(action.argmax()) == RIGHT else -1), 0), CELLS - 1)
         if pos == CELLS - 1:
             reached = True

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from learner.maths import (categorical_kl, disagreement, kl_loss_v2, kl_loss_v3, lambda_return,
+from learner.maths import (categorical_kl, disagreement, imagined_targets, kl_balanced, kl_free_bits, lambda_return,
                            percentile_scale, sample_straight_through, symexp, symlog, twohot,
                            twohot_bins, twohot_loss, twohot_mean, unimix)
 
@@ -142,9 +142,9 @@ def kl_pair():
     return post, prior, kls
 
 
-def test_kl_loss_v2_values_and_gradient_split():
+def test_kl_balanced_values_and_gradient_split():
     post, prior, kls = kl_pair()
-    loss, kl = kl_loss_v2(post, prior, balance=0.8, free=0.0)
+    loss, kl = kl_balanced(post, prior, balance=0.8, free=0.0)
     close(kl, kls)
     assert not kl.requires_grad
     close(loss, 0.8 * sum(kls) / 2 + 0.2 * sum(kls) / 2)
@@ -160,25 +160,25 @@ def test_kl_loss_v2_values_and_gradient_split():
     torch.testing.assert_close(prior_grad, 0.8 * (q - p) / 2)
 
 
-def test_kl_loss_v2_free_nats_clip_the_average():
+def test_kl_balanced_free_nats_clip_the_average():
     post, prior, kls = kl_pair()
     assert max(kls) < 0.5
-    loss, _ = kl_loss_v2(post, prior, balance=0.8, free=0.5)
+    loss, _ = kl_balanced(post, prior, balance=0.8, free=0.5)
     close(loss, 0.5)
     post_grad, prior_grad = torch.autograd.grad(loss, (post, prior))
     assert torch.equal(post_grad, torch.zeros_like(post))
     assert torch.equal(prior_grad, torch.zeros_like(prior))
     # Above the average but below one element: still clipped, because the mean is compared.
-    loss, _ = kl_loss_v2(post, prior, free=(sum(kls) / 2 + max(kls)) / 2)
+    loss, _ = kl_balanced(post, prior, free=(sum(kls) / 2 + max(kls)) / 2)
     assert torch.autograd.grad(loss, prior)[0].abs().sum() == 0
 
 
-def test_kl_loss_v3_free_bits_per_element_and_scales():
+def test_kl_free_bits_free_bits_per_element_and_scales():
     # Element 0: KL(p || [0.01, 0.99]) > 1; element 1: KL(p || softmax([0, 0.1])) < 1.
     post = torch.zeros(2, 1, 2, requires_grad=True)
     prior = torch.tensor([[[0.0, math.log(99.0)]], [[0.0, 0.1]]], requires_grad=True)
     big = 0.5 * math.log(0.5 / 0.01) + 0.5 * math.log(0.5 / 0.99)
-    loss, kl = kl_loss_v3(post, prior, free=1.0, dyn_scale=0.5, rep_scale=0.1)
+    loss, kl = kl_free_bits(post, prior, free=1.0, dyn_scale=0.5, rep_scale=0.1)
     assert kl[0] > 1 > kl[1]
     close(kl[0], big)
     close(loss, ((0.5 + 0.1) * big + (0.5 + 0.1) * 1.0) / 2)
@@ -190,10 +190,10 @@ def test_kl_loss_v3_free_bits_per_element_and_scales():
     torch.testing.assert_close(post_grad[0], 0.1 * post_full[0] / 2)
     assert post_grad[0].abs().sum() > 0
     # Scales select which side learns.
-    loss, _ = kl_loss_v3(post, prior, free=0.0, dyn_scale=1.0, rep_scale=0.0)
+    loss, _ = kl_free_bits(post, prior, free=0.0, dyn_scale=1.0, rep_scale=0.0)
     post_grad, prior_grad = torch.autograd.grad(loss, (post, prior))
     assert post_grad.abs().sum() == 0 and prior_grad.abs().sum() > 0
-    loss, _ = kl_loss_v3(post, prior, free=0.0, dyn_scale=0.0, rep_scale=1.0)
+    loss, _ = kl_free_bits(post, prior, free=0.0, dyn_scale=0.0, rep_scale=1.0)
     post_grad, prior_grad = torch.autograd.grad(loss, (post, prior))
     assert prior_grad.abs().sum() == 0 and post_grad.abs().sum() > 0
 
@@ -246,6 +246,39 @@ def test_lambda_return_terminal_cuts_bootstrap():
     torch.testing.assert_close(returns[0], reward[1] + 0.99 * (0.05 * value[1] + 0.95 * reward[2]))
 
 
+# H = 2 by hand: reward, cont, value [3, 1]; lam 0.5, discount 0.9.
+R, C, V = (torch.tensor([[1.0], [2.0], [3.0]]), torch.tensor([[0.9], [0.5], [0.8]]),
+           torch.tensor([[10.0], [20.0], [30.0]]))
+
+
+def test_imagined_targets_next_dreamerv3():
+    returns, actor_target, weight = imagined_targets(R, C, V, 0.5, 0.9, "next")
+    # R_1 = r_2 + c_2 v_2 = 27; R_0 = r_1 + c_1 (0.5 v_1 + 0.5 R_1) = 2 + 0.5 * 23.5
+    torch.testing.assert_close(returns, torch.tensor([[13.75], [27.0]]))
+    assert actor_target is returns
+    torch.testing.assert_close(weight, torch.tensor([[1.0], [0.5], [0.4]]))  # c0..ct / 0.9
+
+
+def test_imagined_targets_arrival_dreamerv2():
+    """As danijar/dreamerv2's common.lambda_return(reward[:-1], value[:-1], disc[:-1],
+    bootstrap=value[-1]): inputs = r_t + c_t v_t+1 (1 - lam), R_t = inputs_t + c_t lam R_t+1."""
+    returns, actor_target, weight = imagined_targets(R, C, V, 0.5, 0.9, "arrival")
+    # R_1 = r_1 + c_1 v_2 = 17; R_0 = r_0 + c_0 (0.5 v_1 + 0.5 R_1) = 1 + 0.9 * 18.5
+    torch.testing.assert_close(returns, torch.tensor([[17.65], [17.0]]))
+    torch.testing.assert_close(actor_target, torch.tensor([[17.0]]))  # R_t+1 for v_t, t < H-1
+    torch.testing.assert_close(weight, torch.tensor([[1.0], [0.9], [0.45]]))  # 1, c0, c0 c1
+
+
+def test_imagined_targets_terminal_start():
+    """A terminal start (c_0 = 0): next weighs every step 0; arrival (DreamerV2) still trains
+    step 0 (weight 1: v(s_0) learns the reward of arriving there) and nothing after it."""
+    cont = C.clone()
+    cont[0] = 0.0
+    assert imagined_targets(R, cont, V, 0.5, 0.9, "next")[2].abs().sum() == 0
+    torch.testing.assert_close(imagined_targets(R, cont, V, 0.5, 0.9, "arrival")[2],
+                               torch.tensor([[1.0], [0.0], [0.0]]))
+
+
 def test_lambda_return_shape_checks():
     x = torch.zeros(4, 3)
     with pytest.raises(AssertionError):
@@ -286,7 +319,7 @@ def test_cuda_smoke():
     close(twohot_mean(torch.log(twohot(y, bins)), bins).cpu(), y.cpu(), rtol=0, atol=1e-4)
     logits = torch.randn(8, 4, 5, device="cuda", requires_grad=True)
     sample = sample_straight_through(logits, torch.Generator("cuda").manual_seed(0))
-    loss, _ = kl_loss_v3(sample, logits)
+    loss, _ = kl_free_bits(sample, logits)
     loss.backward()
     scale, low_high = percentile_scale(torch.randn(100, device="cuda"), None)
     assert scale.device.type == low_high.device.type == "cuda"
@@ -297,8 +330,8 @@ def test_kl_losses_average_only_where_the_mask_is_set():
     post, prior = torch.randn(2, 3, 4, 5), torch.randn(2, 3, 4, 5)
     mask = torch.tensor([[1.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
     keep = mask.bool()
-    for fn in (lambda p, q, m=None: kl_loss_v2(p, q, 0.8, 0.0, mask=m),
-               lambda p, q, m=None: kl_loss_v3(p, q, 0.5, 0.5, 0.1, mask=m)):
+    for fn in (lambda p, q, m=None: kl_balanced(p, q, 0.8, 0.0, mask=m),
+               lambda p, q, m=None: kl_free_bits(p, q, 0.5, 0.5, 0.1, mask=m)):
         masked, _ = fn(post, prior, mask)
         selected, _ = fn(post[keep].unsqueeze(0), prior[keep].unsqueeze(0))
         torch.testing.assert_close(masked, selected)

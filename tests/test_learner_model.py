@@ -410,9 +410,9 @@ def test_actor_critic_zero_reward(algo):
     assert all(p.grad is None for p in ac.slow_critic.parameters())
 
 
-@pytest.mark.parametrize("algo", ALGOS)
-def test_imagination_from_terminal_start_states_is_not_trained_on(algo):
-    wm, ac, start, n = imagination_setup(algo)
+def test_imagination_from_terminal_start_states_is_not_trained_on():
+    """returns=next (DreamerV3); DreamerV2's arrival weights are in test_learner_maths."""
+    wm, ac, start, n = imagination_setup("dreamerv3")
     one = lambda feat, actions: torch.ones(feat.shape[:2])
     actor_loss, critic_loss, _ = ac.loss(wm, start, torch.zeros(n), one)
     assert actor_loss == 0 and critic_loss == 0
@@ -433,6 +433,48 @@ def _perturb(module, seed):
 
 def _equal(a, b) -> bool:
     return all(torch.equal(x, y) for x, y in zip(a, b))
+
+
+def _ac_losses(ac, wm, start, n, seed=0):
+    torch.manual_seed(seed)  # the same imagined actions each call
+    reward = lambda feat, actions: feat[..., 0].sin()
+    actor_loss, critic_loss, metrics = ac.loss(wm, start, torch.ones(n), reward)
+    return float(actor_loss.detach()), float(critic_loss.detach()), float(metrics["imagined_return"])
+
+
+@pytest.mark.parametrize("algo,target", [("dreamerv2", "slow"), ("dreamerv3", "fast")])
+def test_returns_and_baselines_come_from_the_configured_critic(algo, target):
+    """DreamerV3 (slowtar False): returns and baselines from the fast critic, the slow one
+    only in the regulariser; DreamerV2: from the target (slow) critic."""
+    wm, ac, start, n = imagination_setup(algo)
+    assert ac.cfg.critic_target == target
+    _perturb(ac.critic, 1)
+    _perturb(ac.slow_critic, 2)
+    base = _ac_losses(ac, wm, start, n)
+    other = ac.slow_critic if target == "fast" else ac.critic
+    _perturb(other, 3)
+    changed = _ac_losses(ac, wm, start, n)
+    assert changed[0] == base[0] and changed[2] == base[2]  # actor loss, returns: untouched
+    # The critic loss: through the slow regulariser (dreamerv3), or the fast critic itself.
+    assert changed[1] != base[1]
+
+
+def test_dreamerv3_critic_loss_adds_the_slow_regulariser():
+    """critic loss = weight x (loss(returns) + slowreg x loss(sg(slow prediction))), as
+    DreamerV3's VFunction.loss with critic_slowreg logprob and slowreg 1."""
+    wm, ac, start, n = imagination_setup("dreamerv3")
+    _perturb(ac.slow_critic, 2)
+    assert ac.cfg.slowreg == 1.0
+    with_reg = _ac_losses(ac, wm, start, n)[1]
+    ac.cfg = ac.cfg.__class__({**ac.cfg.to_dict(), "slowreg": 0.0})
+    without = _ac_losses(ac, wm, start, n)[1]
+    torch.manual_seed(0)
+    feat = wm.rssm.feat(wm.rssm.imagine(ac.act, start, ac.cfg.horizon)[0])
+    cont = ac.cfg.discount * wm.cont(feat)
+    cont[0] = ac.cfg.discount
+    weight = (torch.cumprod(cont, 0) / ac.cfg.discount)[:-1]
+    reg = float((weight * ac.critic.loss(feat[:-1], ac.slow_critic(feat[:-1]))).mean().detach())
+    assert with_reg == pytest.approx(without + reg, rel=1e-5)
 
 
 def test_slow_critic_hard_copy_every_n_updates_dreamerv2():
@@ -701,3 +743,95 @@ def test_a_bf16_autocast_update_runs_on_the_cpu_with_return_normalisation():
     returns = torch.randn(64).to(torch.bfloat16)
     scale, low_high = percentile_scale(returns, None)
     assert low_high.dtype == torch.float32 and scale >= 1.0
+
+
+# --- 9. head settings and the authors' details ----------------------------------------------
+
+@pytest.mark.parametrize("kind", ["vector", "image"])
+def test_reconstruction_scale_follows_the_setting(kind):
+    """recon=gaussian (DreamerV2's unit-Gaussian NLL) is 0.5 x sum of squares, recon=mse
+    (DreamerV3) the plain sum: on the same weights the second is exactly twice the first."""
+    losses = {}
+    for recon in ("gaussian", "mse"):
+        agent = make_agent(kind, "dreamerv3", overrides=[f"world_model.recon={recon}"])
+        torch.manual_seed(1)
+        losses[recon] = float(agent.world_model.loss(make_batch(kind))[1]["recon_loss"].detach())
+    assert losses["mse"] == pytest.approx(2 * losses["gaussian"], rel=1e-5)
+    assert config("dreamerv2").world_model.recon == "gaussian"
+    assert config("dreamerv3").world_model.recon == "mse"
+
+
+def test_twohot_heads_combine_with_the_balanced_kl():
+    agent = make_agent("vector", "dreamerv2", overrides=[
+        "world_model.reward_head=symlog_twohot", "behavior.critic_head=symlog_twohot"])
+    assert agent.world_model.reward_head.twohot and agent.task_behavior.critic.twohot
+    torch.manual_seed(0)
+    batch = make_batch()
+    _, metrics, post = agent.world_model.loss(batch)
+    _, prior = agent.world_model.rssm.observe(agent.world_model.encoder(batch["obs"]),
+                                              batch["action"], batch["is_first"])
+    # Not a replay: recompute the balanced KL on the same posteriors.
+    from learner.maths import kl_balanced
+    expected, _ = kl_balanced(post["logits"], agent.world_model.rssm.prior_logits(post["deter"]),
+                              0.8, 0.0, mask=batch["valid"].float())
+    assert float(metrics["kl_loss"]) == pytest.approx(float(expected), rel=1e-5)
+
+
+def test_a_sequence_sampled_mid_episode_starts_like_an_episode():
+    """The first step of every sampled sequence is a start: the zero state, and its action
+    (which led from a state the sequence does not hold) is ignored, is_first or not."""
+    batch = make_batch()
+    batch["is_first"][:, 0] = False
+    batch["action"][:, 0] = F.one_hot(torch.tensor([1, 2]), A).float()
+    other = {**batch, "action": batch["action"].clone()}
+    other["action"][:, 0] = F.one_hot(torch.tensor([3, 0]), A).float()
+    results = []
+    for b in (batch, other):
+        agent = make_agent("vector", "dreamerv3")
+        torch.manual_seed(0)
+        results.append(agent.update(b))
+    assert results[0] == results[1]
+
+
+def test_rssm_hidden_width_is_its_own_setting():
+    cfg = config(overrides=["model.hidden=48"])
+    rssm = RSSM(A, 16, cfg.model)
+    assert cfg.model.units == 128
+    assert rssm.img_in_stoch.out_features == rssm.obs_deter.out_features == 48
+    assert load(["minigrid3"]).model.hidden == 1024  # the authors' DreamerV2 RSSM
+
+
+def test_plan2explore_ensemble_heads_are_4_x_400_by_default():
+    cfg = load(["p2e"])
+    members = Plan2Explore(64, A, 32, cfg).net
+    widths = [m.weight.shape[-1] for m in members if hasattr(m, "weight")]
+    assert widths == [400, 400, 400, 400, 32]
+    assert [m.weight.shape[0] for m in members if hasattr(m, "weight")] == [10] * 5
+
+
+def _bias_actor(actor, action):
+    with torch.no_grad():
+        actor[-1].weight.zero_()
+        actor[-1].bias.fill_(-10.0)
+        actor[-1].bias[action] = 10.0
+
+
+def test_separate_policies_collect_with_the_explorer_and_evaluate_the_task_actor():
+    """plan2explore.separate_policies: workers act with the exploration actor, the evaluator
+    (greedy) with the task actor; both travel in the published acting weights."""
+    agent = make_agent("vector", "p2e", overrides=["plan2explore.separate_policies=true"])
+    _bias_actor(agent.explore_behavior.actor, 1)
+    _bias_actor(agent.task_behavior.actor, 2)
+    weights = agent.policy().state_dict()
+    fresh = make_agent("vector", "p2e", overrides=["plan2explore.separate_policies=true"],
+                       seed=5).policy()
+    fresh.load_acting_weights(weights)
+    obs = make_obs("vector", (3,), torch.Generator().manual_seed(0))
+    first = torch.ones(3, dtype=torch.bool)
+    _, collect = fresh(fresh.initial(3), obs, first)
+    _, evaluate = fresh(fresh.initial(3), obs, first, evaluate=True)
+    assert collect.argmax(-1).tolist() == [1, 1, 1]
+    assert evaluate.argmax(-1).tolist() == [2, 2, 2]
+    # One actor (the default): both roles use it, and it is published once.
+    single = make_agent("vector", "p2e").policy()
+    assert not any(k.startswith("task_actor.") for k in single.state_dict())
