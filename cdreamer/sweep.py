@@ -10,8 +10,10 @@ variant is also the trial's `method`. Each trial is a full run (its own replay s
 workers, evaluator) in its own placement group holding what its parts ask for (learner CPUs/GPUs,
 one bundle per worker), so Ray places it by its needs and queues the rest. Run dirs are
 DIR/VARIANT/seedK (and DIR/single-task/TASK/seedK for the forward-transfer references), so
-running the same command again skips finished trials and resumes interrupted ones. A failed
-trial is retried once (resuming its run dir), then reported.
+running the same command again skips finished trials and resumes interrupted ones. A trial whose
+run dir holds a run of another config (other presets or --set values) is refused before any trial
+starts, with the differing keys (exit status 2): it would be skipped or resumed with its old config
+under the new label. A failed trial is retried once (resuming its run dir), then reported.
 """
 
 import argparse
@@ -28,7 +30,7 @@ from tqdm import tqdm
 
 from cdreamer import report
 from cdreamer.records import read_records
-from cdreamer.run import Run, RunError, check, start_ray, trial_bundles
+from cdreamer.run import Run, RunError, check, run_config, start_ray, trial_bundles
 from learner.config import PRESETS, Config, from_snapshot, load
 from replay_server.admission import ADMISSIONS
 from replay_server.sampling import SAMPLINGS
@@ -92,6 +94,44 @@ def trials(args) -> list[tuple[Path, Config]]:
 def finished(run_dir: Path) -> bool:
     path = run_dir / "metrics.jsonl"
     return path.exists() and any(r.get("event") == "finished" for r in read_records(path))
+
+
+def _changes(old: dict, new: dict, where: str = "") -> list[str]:
+    """'key: old -> new' for every dotted key whose value differs (both merged onto the defaults,
+    so they have the same keys)."""
+    out = []
+    for key, value in new.items():
+        if isinstance(value, dict):
+            out += _changes(old[key], value, f"{where}{key}.")
+        elif old[key] != value:
+            out.append(f"{where}{key}: {old[key]!r} -> {value!r}")
+    return out
+
+
+def config_mismatch(run_dir: Path, old: Config, new: Config) -> str | None:
+    """Why the run in `run_dir`, made with `old`, must not be skipped or resumed as a trial of
+    `new`; None when the two are equal. No key is exempt: a resumed trial runs on `old` whatever
+    `new` says, and a skipped one is reported under `new`'s label."""
+    changes = _changes(old.to_dict(), new.to_dict())
+    if not changes:
+        return None
+    more = f" and {len(changes) - 5} more" if len(changes) > 5 else ""
+    return (f"{run_dir} already holds a run made with another config ({'; '.join(changes[:5])}"
+            f"{more}); rerun with its original presets and --set values to skip or resume it, "
+            "or give another --dir for the new ones")
+
+
+def refuse_changed(todo: list[tuple[Path, Config]]) -> None:
+    """Raises ValueError at the first trial whose run dir holds a run of another config."""
+    for run_dir, config in todo:
+        if (run_dir / "config.yaml").exists() and (run_dir / "metrics.jsonl").exists():
+            try:
+                old = run_config(run_dir)
+            except ValueError as e:  # e.g. a key since renamed: resuming it would fail too
+                raise ValueError(f"{run_dir / 'config.yaml'}: {e}") from None
+            mismatch = config_mismatch(run_dir, old, config)
+            if mismatch:
+                raise ValueError(mismatch)
 
 
 @ray.remote(num_cpus=0, max_retries=0)
@@ -198,6 +238,7 @@ def main(argv: list[str] | None = None) -> None:
             raise ValueError(f"--variants: {','.join(args.variants)!r} is empty or repeats a "
                              "variant (each has one run dir per seed)")
         todo = trials(args)
+        refuse_changed(todo)  # before any trial starts, so nothing in DIR changes
     except ValueError as e:
         p.exit(2, f"{p.prog}: error: {e}\n")
     print(f"{len(todo)} trials in {args.dir}", file=sys.stderr)

@@ -4,7 +4,9 @@ The head runs under `--block` and is stopped by ending that process, which stops
 cluster: `ray stop` would stop every Ray on the machine, a training run beside the tests included.
 """
 
+import argparse
 import json
+import re
 import signal
 import socket
 import subprocess
@@ -17,8 +19,9 @@ import ray
 from ray.util.placement_group import placement_group
 from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
 
-from cdreamer.run import bundle_strategy, start_ray, trial_bundles
-from cdreamer.sweep import parse_seeds, variant_overrides
+from cdreamer.run import Run, bundle_strategy, start_ray, trial_bundles
+from cdreamer.sweep import (config_mismatch, main, parse_seeds, refuse_changed, trials,
+                            variant_overrides)
 from learner.config import load
 
 RAY = str(Path(sys.executable).with_name("ray"))
@@ -120,6 +123,49 @@ def test_seeds_and_variants_are_checked():
                               capture_output=True, text=True, timeout=120)
     assert repeated.returncode == 2 and "--variants: 'fifo,fifo'" in repeated.stderr
     assert "Traceback" not in repeated.stderr
+
+
+def sweep_trials(directory, presets=("minigrid3-cpu",), overrides=TRIAL):
+    """The trials `cdreamer sweep --seeds 0 --variants fifo --single-task-refs` resolves."""
+    return trials(argparse.Namespace(preset=list(presets), overrides=list(overrides),
+                                     variants=["fifo"], seeds=[0], dir=directory,
+                                     single_task_refs=True))
+
+
+def files(directory) -> dict:
+    return {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in directory.rglob("*") if p.is_file()}
+
+
+def test_a_rerun_with_the_same_settings_is_not_refused(tmp_path):
+    for run_dir, config in sweep_trials(tmp_path):  # its run dir as made by the sweep, unstarted
+        Run.create(config, run_dir)
+    refuse_changed(sweep_trials(tmp_path))
+    assert config_mismatch(tmp_path, load(["minigrid3-cpu"]), load(["minigrid3-cpu"])) is None
+    assert config_mismatch(tmp_path, load(["minigrid3-cpu"]), load(["minigrid3"])).endswith(
+        " more); rerun with its original presets and --set values to skip or resume it, "
+        "or give another --dir for the new ones")
+
+
+@pytest.mark.parametrize("presets, overrides, change", [
+    (["minigrid3-cpu"], [*TRIAL, "train_ratio=4"], "train_ratio: 2.0 -> 4.0"),
+    (["minigrid3-cpu", "XS"], TRIAL, "model.deter: 128 -> 256"),
+], ids=["set", "presets"])
+def test_a_rerun_with_other_settings_is_refused_and_changes_nothing(
+        tmp_path, capsys, presets, overrides, change):
+    for run_dir, config in sweep_trials(tmp_path):
+        Run.create(config, run_dir)
+    before = files(tmp_path)
+    with pytest.raises(SystemExit) as refused:
+        main(["--preset", *presets, "--seeds", "0", "--variants", "fifo", "--single-task-refs",
+              "--dir", str(tmp_path), "--no-progress", "--set", *overrides])
+    assert refused.value.code == 2
+    message = capsys.readouterr().err
+    assert f"{tmp_path / 'fifo' / 'seed0'} already holds a run made with another config" in message
+    assert change in message and "another --dir" in message and "Traceback" not in message
+    assert files(tmp_path) == before
+    ref = sweep_trials(tmp_path, presets, overrides)[1:]  # a single-task reference is checked too
+    with pytest.raises(ValueError, match=f"single-task/.*/seed0 .*{re.escape(change)}"):
+        refuse_changed(ref)
 
 
 @ray.remote
