@@ -15,6 +15,7 @@ Record kinds and their keys:
     status  {kind, env_step, event, ...}                    started / resumed / stopped / finished
 """
 
+import gzip
 import json
 from pathlib import Path
 
@@ -29,10 +30,19 @@ RECORD_KEYS = {
 }
 
 
+def log_path(run_dir: Path) -> Path:
+    """A run dir's metrics.jsonl, or the metrics.jsonl.gz it was archived as
+    (docs/results/EXP/runs/...) where there is no plain one."""
+    plain = Path(run_dir) / "metrics.jsonl"
+    archived = plain.with_name("metrics.jsonl.gz")
+    return archived if archived.exists() and not plain.exists() else plain
+
+
 def read_records(path: Path) -> list[dict]:
-    """Every whole record of a metrics.jsonl; a torn last line (a killed run) is skipped."""
+    """Every whole record of a metrics.jsonl (or .jsonl.gz); a torn last line (a killed run) is
+    skipped."""
     records = []
-    with open(path) as f:
+    with (gzip.open if Path(path).suffix == ".gz" else open)(path, "rt") as f:
         for line in f:
             try:
                 records.append(json.loads(line))

@@ -1,13 +1,15 @@
 """`cdreamer report RUN_DIR... [--refs REF_DIR...] --out DIR`: continual-RL metrics of many runs.
 
 Runs are grouped by the `method` of their run record; single-task reference runs (`--refs`,
-one task each) are matched to tasks by name for forward transfer. Writes `report.md`,
-`report.html`, PNGs beside them and `metrics.json` (every number in the tables and more).
-A run dir that is malformed or incomplete is named under "Skipped" and left out.
+one task each) are matched to tasks by name for forward transfer. A run dir holds its
+`metrics.jsonl`, or `metrics.jsonl.gz` as archived under docs/results/EXP/runs. Writes
+`report.md`, `report.html`, PNGs beside them and `metrics.json` (every number in the tables and
+more). A run dir that is malformed or incomplete is named under "Skipped" and left out.
 """
 
 import argparse
 import html
+import itertools
 import json
 import math
 import sys
@@ -15,23 +17,24 @@ from collections import defaultdict
 from pathlib import Path
 
 from cdreamer import plots
-from cdreamer.aggregate import summarize
+from cdreamer.aggregate import permutation_test, summarize
 from cdreamer.metrics import DENOMINATORS, PERFORMANCE, IncompleteRun, RunCurves, curves_from_records, run_metrics
-from cdreamer.records import read_records
+from cdreamer.records import log_path, read_records
 
 SUMMARY_METRICS = ["average_performance", "forgetting", "forward_transfer_paper",
                    "forward_transfer_continual_world"]
 PER_TASK_METRICS = {"own_phase_best": "best in own phase", "final": "final",
                     "forgetting": "forgetting"}
+COMPARED_METRICS = ("average_performance", "forgetting")
 
 
 def load_runs(run_dirs: list[Path], performance: str) -> tuple[list[tuple[Path, RunCurves]], list[dict]]:
     loaded, skipped = [], []
     for run_dir in run_dirs:
         try:
-            records = read_records(Path(run_dir) / "metrics.jsonl")
+            records = read_records(log_path(run_dir))
             loaded.append((Path(run_dir), curves_from_records(records, performance)))
-        except (OSError, KeyError, TypeError, ValueError) as e:
+        except (OSError, EOFError, KeyError, TypeError, ValueError) as e:  # EOF: a cut-off .gz
             skipped.append({"run_dir": str(run_dir), "reason": f"{type(e).__name__}: {e}"})
     return loaded, skipped
 
@@ -77,41 +80,131 @@ def build(run_dirs: list[Path], ref_dirs: list[Path] = (), performance: str = "s
         methods[method] = {"tasks": tasks, "runs": rows, "summary": summary, "per_task": per_task}
     report = {"performance": performance, "bootstrap": {"reps": reps, "seed": seed},
               "forward_transfer_denominators": DENOMINATORS, "methods": methods,
+              "comparisons": comparisons(methods),
               "references": {task: len(r) for task, r in refs.items()},
               "skipped": skipped + [{**s, "reference": True} for s in ref_skipped]}
     return report, dict(groups)
+
+
+def comparisons(methods: dict) -> list[dict]:
+    """Every pair of methods on the same tasks, on each of COMPARED_METRICS: the difference of
+    their means and the one-sided permutation test in each direction."""
+    out = []
+    for metric, ((a, ma), (b, mb)) in itertools.product(
+            COMPARED_METRICS, itertools.combinations(methods.items(), 2)):
+        if ma["tasks"] == mb["tasks"]:
+            x, y = ([r[metric] for r in m["runs"]] for m in (ma, mb))
+            sa, sb = ma["summary"][metric], mb["summary"][metric]
+            greater = permutation_test(x, y)
+            out.append({"metric": metric, "a": a, "b": b, "n_a": sa["n"], "n_b": sb["n"],
+                        "difference": sa["mean"] - sb["mean"], "p_a_greater": greater["p"],
+                        "p_b_greater": permutation_test(y, x)["p"],
+                        "exact": greater["exact"], "splits": greater["splits"]})
+    return out
 
 
 def _count(n: int, noun: str) -> str:
     return f"{n} {noun}{'' if n == 1 else 's'}"
 
 
-def _cell(s: dict) -> tuple[str, str]:
+def _number(x: float) -> str:
+    return "undefined" if math.isnan(x) else f"{x:.2f}"
+
+
+def _spread(s: dict) -> str:
+    return "undefined" if s["n"] == 0 else f"{s['mean']:.2f} ± {s['std']:.2f}"
+
+
+def _interval(s: dict, runs: int | None = None) -> str:
+    """IQM [CI]; "[range ...]" where the CI is only the lowest and highest run; the number of
+    runs where it is not the row's `runs` (a metric undefined for some)."""
     if s["n"] == 0:
-        return "undefined", "undefined"
-    return f"{s['mean']:.2f} ± {s['std']:.2f}", f"{s['iqm']:.2f} [{s['ci'][0]:.2f}, {s['ci'][1]:.2f}]"
+        return "undefined"
+    low, high = s["ci"]
+    text = f"{s['iqm']:.2f} [{'range ' if s['ci_is_range'] else ''}{low:.2f}, {high:.2f}]"
+    return text if runs in (None, s["n"]) else f"{text} (n={s['n']})"
+
+
+def tables(report: dict) -> list[tuple]:
+    """The report's numbers as (kind, content) blocks, no headings or images: report.md shows
+    them, and scripts/results_tables.py puts them into the docs."""
+    performance = (f"{report['performance']} rate" if report["performance"] == "success"
+                   else "mean episode return")
+    bootstrap = report["bootstrap"]
+    out = [("p", f"Performance: {performance}. Forward transfer (paper) divides by 1 - AUC_tau; "
+                 "(CW) is Continual World's, divided by 1 - AUC_ref. Mean ± std over runs; IQM "
+                 f"[95 % stratified-bootstrap CI, {bootstrap['reps']} resamples, seed "
+                 f"{bootstrap['seed']}].")]
+    if any(s["ci_is_range"] for s in _summaries(report["methods"])):
+        out.append(("p", "[range low, high]: with this few runs (at most 4 for a 95 % interval) "
+                         "the bootstrap interval is just the lowest and highest run."))
+    out += [summary_table(report["methods"]), per_task_table(report["methods"]),
+            *per_run_tables(report["methods"])]
+    if report["comparisons"]:
+        out += comparison_table(report["comparisons"])
+    return out
+
+
+def _summaries(methods: dict) -> list[dict]:
+    return [s for m in methods.values() for s in [
+        *m["summary"].values(), *(v for task in m["per_task"].values() for v in task.values())]]
+
+
+def summary_table(methods: dict) -> tuple:
+    rows = [[method, plots.METRIC_LABELS[k], str(s["n"]), _spread(s), _interval(s)]
+            for method, m in methods.items() for k, s in m["summary"].items()]
+    return "table", (["method", "metric", "runs", "mean ± std", "IQM [CI]"], rows)
+
+
+def per_task_table(methods: dict) -> tuple:
+    header = ["method", "task", "runs", *(f"{v} (IQM [CI])" for v in PER_TASK_METRICS.values())]
+    rows = [[method, task, str(len(m["runs"])), *(_interval(s, len(m["runs"])) for s in t.values())]
+            for method, m in methods.items() for task, t in m["per_task"].items()]
+    return "table", (header, rows)
+
+
+def per_run_tables(methods: dict) -> list[tuple]:
+    """One row per run, by seed; a table per task sequence (usually one for all methods)."""
+    by_tasks = defaultdict(list)
+    for method, m in methods.items():
+        by_tasks[tuple(m["tasks"])].append(method)
+    out = []
+    for tasks, names in by_tasks.items():
+        header = ["method", "seed", "average performance", "forgetting",
+                  *(f"{plots.short_name(t)}: best in own phase → final" for t in tasks)]
+        rows = [[method, str(r["seed"]), _number(r["average_performance"]),
+                 _number(r["forgetting"]),
+                 *(" → ".join(_number(r["per_task"][t][k]) for k in ("own_phase_best", "final"))
+                   for t in tasks)]
+                for method in names for r in sorted(methods[method]["runs"], key=lambda r: r["seed"])]
+        out.append(("table", (header, rows)))
+    return out
+
+
+def comparison_table(comparisons: list[dict]) -> list[tuple]:
+    rows = [[plots.METRIC_LABELS[c["metric"]], f"{c['a']} vs {c['b']}", _number(c["difference"]),
+             _number(c["p_a_greater"]), _number(c["p_b_greater"]), str(c["n_a"]), str(c["n_b"]),
+             f"{c['splits']} {'(all)' if c['exact'] else 'random'}"] for c in comparisons]
+    return [("p", "One-sided permutation tests of the difference of means: p (A > B) is the share "
+                  "of the ways to split both methods' runs into groups of their sizes whose "
+                  "difference is at least the observed one (every split, or 100000 seeded random "
+                  "ones where there are more), so never below 1 / splits."),
+            ("table", (["metric", "A vs B", "mean A - mean B", "p (A > B)", "p (B > A)", "runs A",
+                        "runs B", "splits"], rows))]
 
 
 def blocks(report: dict, images: dict[str, list[Path]]) -> list[tuple]:
     """The document as (kind, content) blocks, rendered to markdown and to HTML alike."""
-    out = [("h1", "Continual-RL report"),
-           ("p", f"Performance: {report['performance']} rate" if report["performance"] == "success"
-            else "Performance: mean episode return"),
-           ("p", "Forward transfer (paper) divides by 1 - AUC_tau; (CW) is Continual World's, "
-                 "divided by 1 - AUC_ref. Mean ± std over runs; IQM [95 % stratified-bootstrap CI, "
-                 f"{report['bootstrap']['reps']} resamples, seed {report['bootstrap']['seed']}].")]
+    out = [("h1", "Continual-RL report"), *tables(report)]
     for method, m in report["methods"].items():
         out.append(("h2", f"{method} ({_count(len(m['runs']), 'run')})"))
-        rows = [[plots.METRIC_LABELS[k], *_cell(s), str(s["n"])] for k, s in m["summary"].items()]
-        out.append(("table", (["metric", "mean ± std", "IQM [CI]", "n"], rows)))
-        rows = [[task, *(_cell(s)[1] for s in m["per_task"][task].values())] for task in m["tasks"]]
-        out.append(("table", (["task (IQM [CI])", *PER_TASK_METRICS.values()], rows)))
         out += [("img", p) for p in images.get(method, [])]
     out.append(("h2", "All methods"))
     out += [("img", p) for p in images.get("", [])]
     if report["skipped"]:
         out.append(("h2", "Skipped"))
-        out.append(("table", (["run dir", "why"], [[s["run_dir"], s["reason"]] for s in report["skipped"]])))
+        rows = [[s["run_dir"], s["reason"]] for s in report["skipped"]]
+        out.append(("table", (["run dir", "why"], rows)))
     return out
 
 
@@ -157,6 +250,7 @@ def write(report: dict, groups: dict[str, list[RunCurves]], out: Path) -> None:
             images[method].append(plots.replay_composition(runs, out / f"replay_{i}.png"))
     if groups:
         images[""].append(plots.average_curves(groups, out / "average.png", ylabel))
+        images[""].append(plots.seed_curves(groups, out / "seeds.png", ylabel))
         images[""].append(plots.metric_bars(
             {m: v["summary"] for m, v in report["methods"].items()}, out / "metrics.png"))
     doc = blocks(report, images)

@@ -1,12 +1,14 @@
 """Continual-RL metrics against hand-computed values on synthetic logs, and the report."""
 
+import gzip
+import itertools
 import json
 import math
 
 import numpy as np
 import pytest
 
-from cdreamer.aggregate import curve_band, summarize
+from cdreamer.aggregate import curve_band, permutation_test, summarize
 from cdreamer.metrics import IncompleteRun, curves_from_records, run_metrics, value_at
 from cdreamer.report import build, main
 
@@ -122,6 +124,67 @@ def test_summary_iqm_ci_and_mean_std():
     assert summarize([math.nan, 0.5])["n"] == 1 and summarize([math.nan])["n"] == 0
 
 
+def test_the_ci_of_at_most_four_runs_is_their_range():
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 4):
+        x = rng.random(n)
+        s = summarize(x)
+        assert s["ci_is_range"] and s["ci"] == pytest.approx([x.min(), x.max()])
+    assert not summarize(rng.random(5))["ci_is_range"]
+
+
+def test_permutation_test_against_hand_counted_splits():
+    # [4, 5, 6] vs [1, 2, 3]: of the C(6, 3) = 20 splits only the observed one has a sum >= 15
+    assert permutation_test([4, 5, 6], [1, 2, 3]) == {"p": 1 / 20, "exact": True, "splits": 20}
+    assert permutation_test([1, 2, 3], [4, 5, 6])["p"] == 1.0
+    # [1, 3] vs [2]: group sums of the 3 splits 4, 3, 5; the observed 4 or more twice
+    assert permutation_test([1, 3], [2])["p"] == pytest.approx(2 / 3)
+    assert permutation_test([0.5, 0.5], [0.5, 0.5])["p"] == 1.0  # ties count as extreme
+    assert math.isnan(permutation_test([math.nan], [1.0])["p"])
+
+
+def test_permutation_test_ignores_order_and_the_directions_sum_to_one_plus_ties():
+    rng = np.random.default_rng(0)
+    a, b = rng.random(5), rng.random(6) + 0.2
+    p = permutation_test(a, b)["p"]
+    for _ in range(5):
+        assert permutation_test(rng.permutation(a), rng.permutation(b))["p"] == pytest.approx(p)
+    pooled = np.concatenate([a, b])
+    ties = np.mean([math.isclose(pooled[list(g)].sum(), a.sum())
+                    for g in itertools.combinations(range(11), 5)])
+    assert p + permutation_test(b, a)["p"] == pytest.approx(1 + ties)
+
+
+def test_permutation_test_samples_seeded_splits_where_there_are_too_many():
+    rng = np.random.default_rng(1)
+    a, b = rng.random(12) + 0.3, rng.random(12)  # C(24, 12) = 2.7 million splits
+    sampled = permutation_test(a, b)
+    assert not sampled["exact"] and sampled["splits"] == 100_000
+    assert sampled == permutation_test(a, b) and 1 / 100_001 <= sampled["p"] < 0.05
+    assert permutation_test(a, b, seed=1)["p"] != sampled["p"]
+
+
+def test_an_archived_gzip_log_reads_as_the_plain_one(tmp_path):
+    plain = write_run(tmp_path / "plain", log(RUN))
+    archived = tmp_path / "archived"
+    archived.mkdir()
+    text = (plain / "metrics.jsonl").read_text()
+    (archived / "metrics.jsonl.gz").write_bytes(gzip.compress((text + '{"kind": "ev').encode()))
+    assert without_run_dirs(build([archived])[0]) == without_run_dirs(build([plain])[0])  # torn line skipped
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    (cut / "metrics.jsonl.gz").write_bytes(gzip.compress(text.encode())[:-20])
+    report, _ = build([plain, cut])
+    assert [s["run_dir"] for s in report["skipped"]] == [str(cut)]
+
+
+def test_eval_records_with_the_actual_step_and_update_count_read_the_same():
+    records = log(RUN)
+    extended = [{**r, "actual_env_step": r["env_step"] + 7, "updates": 3} if r["kind"] == "eval"
+                else r for r in records]
+    assert run_metrics(curves_from_records(extended)) == run_metrics(curves_from_records(records))
+
+
 def test_an_unfinished_or_short_reference_is_not_used(tmp_path):
     run = write_run(tmp_path / "run", log(RUN))
     good = [write_run(tmp_path / f"ref-{t}", log({t: v[0]}, steps=(100,), method="single-task"))
@@ -143,6 +206,11 @@ def test_a_run_of_a_method_on_other_tasks_is_skipped_by_name(tmp_path):
     report, _ = build([first, other])
     assert len(report["methods"]["fifo"]["runs"]) == 1
     assert report["skipped"][0]["run_dir"] == str(other) and "TaskC" in report["skipped"][0]["reason"]
+
+
+def without_run_dirs(report):
+    return {method: {**m, "runs": [{k: v for k, v in r.items() if k != "run_dir"} for r in m["runs"]]}
+            for method, m in report["methods"].items()}
 
 
 def write_run(path, records):
@@ -181,17 +249,24 @@ def test_report_renders_every_section_and_skips_bad_run_dirs(tmp_path, capsys):
         assert section in md, section
     for method in ("fifo", "reservoir"):
         s = report["methods"][method]["summary"]["average_performance"]
-        assert f"{s['mean']:.2f} ± {s['std']:.2f}" in md
-        assert f"{s['iqm']:.2f} [{s['ci'][0]:.2f}, {s['ci'][1]:.2f}]" in md
+        assert f"| {method} | average performance | 3 | {s['mean']:.2f} ± {s['std']:.2f} |" in md
+        assert s["ci_is_range"] and f"{s['iqm']:.2f} [range {s['ci'][0]:.2f}, {s['ci'][1]:.2f}]" in md
         finals = [r["average_performance"] for r in report["methods"][method]["runs"]]
         assert s["mean"] == pytest.approx(np.mean(finals))
         best = report["methods"][method]["per_task"][A]["own_phase_best"]
-        assert best["n"] == 3 and f"| {A} | {best['iqm']:.2f} [{best['ci'][0]:.2f}," in md
+        assert best["n"] == 3 and f"| {method} | {A} | 3 | {best['iqm']:.2f} [range {best['ci'][0]:.2f}," in md
+        first = min(report["methods"][method]["runs"], key=lambda r: r["seed"])
+        assert f"| {method} | 0 | {first['average_performance']:.2f} |" in md  # a row per seed
+    assert "[range low, high]: with this few runs" in md
+    [compared] = [c for c in report["comparisons"] if c["metric"] == "average_performance"]
+    assert (compared["a"], compared["b"], compared["n_a"], compared["n_b"]) == ("fifo", "reservoir", 3, 3)
+    assert compared["p_b_greater"] == pytest.approx(1 / 20) and compared["exact"]  # all reservoir's higher
+    assert "| average performance | fifo vs reservoir |" in md and "| 20 (all) |" in md
     fifo = report["methods"]["fifo"]["summary"]["average_performance"]["mean"]
     assert fifo < report["methods"]["reservoir"]["summary"]["average_performance"]["mean"]
     pngs = sorted(p.name for p in out.glob("*.png"))
     assert pngs == ["average.png", "curves_0.png", "curves_1.png", "metrics.png", "replay_0.png",
-                    "replay_1.png"]
+                    "replay_1.png", "seeds.png"]
     assert all(f"({name})" in md for name in pngs)
     assert all((out / name).stat().st_size > 5000 for name in pngs)
     assert "<table>" in (out / "report.html").read_text()
