@@ -4,7 +4,10 @@ TensorBoard events.
 Record kinds and their keys:
     run     {kind, method, seed, tasks, steps_per_task}   the first line; tasks as trained,
                                                            repeated per cycle
-    eval    {kind, env_step, task, task_index, episodes, success, return}
+    eval    {kind, env_step, task, task_index, episodes, success, return, policy_version,
+             updates, actual_env_step}             env_step the nominal point; the env steps
+                                                   reached and the learner's update count of
+                                                   the weights used when it started
     replay  {kind, env_step, steps_by_task}                the buffer's composition at each eval
     collect {kind, env_step, task, episodes, return, success}  the actors' own episodes finished
                                                            since the previous eval (mean return,
@@ -24,7 +27,7 @@ from torch.utils.tensorboard import SummaryWriter
 RECORD_KEYS = {
     "run": {"kind", "method", "seed", "tasks", "steps_per_task"},
     "eval": {"kind", "env_step", "task", "task_index", "episodes", "success", "return",
-             "policy_version"},
+             "policy_version", "updates", "actual_env_step"},
     "replay": {"kind", "env_step", "steps_by_task"},
     "collect": {"kind", "env_step", "task", "episodes", "return", "success"},
 }

@@ -15,6 +15,10 @@
   (prefill + replayed steps / train_ratio): the replay ratio holds when the learner is slower.
 - At every multiple of `eval.every` env steps and at the end, the evaluator runs on every task;
   workers wait if they would pass the next evaluation point while one is still running.
+- `run.lockstep`: the same parts take turns instead, in rounds: each worker one chunk, in
+  order; the learner exactly the updates those env steps earn; the evaluator when a point is
+  passed. A seed's run then repeats exactly on one machine (timings aside), at the cost of
+  acting and learning no longer overlapping.
 """
 
 import json
@@ -147,12 +151,14 @@ class Run:
         self.evaluator = RemoteEvaluator.options(num_cpus=0).remote(
             list(self.schedule.tasks), config, run.obs_mode, run.time_limit, self.action_dim,
             cfg.eval.episodes, cfg.seed)
-        self.learner_done = self.learner.run.remote()
+        self.learner_done = None if run.lockstep else self.learner.run.remote()
+        self.learner.task_boundary.remote(self.phase)  # again: a kill may have cut it short
         evals = [r["env_step"] for r in read_records(self.log.path) if r["kind"] == "eval"]
         self.next_eval = max(evals) + cfg.eval.every if evals else 0
-        self.version, self.weights, self.pending_eval = 0, None, None
+        self.version, self.weights, self.weights_updates, self.pending_eval = 0, None, 0, None
         self.done = bool(evals) and max(evals) >= self.schedule.total_steps
-        self.runs = {w.run.remote(run.chunk_steps): i for i, w in enumerate(self.workers)}
+        self.runs = {} if run.lockstep else {
+            w.run.remote(run.chunk_steps): i for i, w in enumerate(self.workers)}
         self.poll, self.next_poll = None, 0.0  # the learner's status, asked every LEARNER_POLL_S
         self.status, self.latest_success, self.worker_state = {}, {}, [{} for _ in self.workers]
         self.collected: dict[str, list] = {}  # task -> [episodes, return sum, successes] since the last eval
@@ -193,8 +199,9 @@ class Run:
             return
         if hasattr(self, "learner"):
             self.learner.stop.remote()
+            done = self.learner_done or self.learner.finish.remote()
             try:  # a learner still starting (waiting for episodes) has nothing to save
-                ray.get(self.learner_done, timeout=300 if self.status else 5)
+                ray.get(done, timeout=300 if self.status else 5)
             except (ray.exceptions.RayError, TimeoutError) as e:
                 if self.status:
                     log.warning("learner did not stop cleanly: %s", cause(e))
@@ -246,6 +253,9 @@ class Run:
                 bar.set_postfix_str(self._postfix(), refresh=False)
 
     def _step(self) -> None:
+        if self.config.run.lockstep:
+            self._round()
+            return
         self.env_steps = self._env_steps()
         self._poll_learner()
         self._follow_schedule()
@@ -257,6 +267,44 @@ class Run:
             if ref in self.runs:
                 self._finish_run(ref)
 
+    def _round(self) -> None:
+        """Lockstep: each worker one chunk, in order; then the updates those steps earn;
+        then an evaluation if a point was passed, waited for."""
+        for i, worker in enumerate(self.workers):
+            ref = worker.run.remote(self.config.run.chunk_steps)
+            self.runs[ref] = i
+            ray.wait([ref])
+            self._finish_run(ref)
+        self.env_steps = self._env_steps()
+        self._follow_schedule()
+        cfg = self.config
+        earned = int(max(0, self.env_steps - cfg.replay.prefill) * cfg.train_ratio
+                     // (cfg.batch_size * cfg.batch_length))
+        if earned <= self.status.get("updates", 0):
+            return  # nothing earned yet; the learner may still be waiting for a first episode
+        try:
+            status = ray.get(self.learner.train.remote(
+                earned - self.status.get("updates", 0), self.env_steps, self.phase))
+        except ray.exceptions.RayError as e:
+            raise RunError(f"the learner stopped: {cause(e)}") from None
+        for record in status.pop("records"):
+            self.log.write({**record, "kind": "train", "env_step": self.env_steps,
+                            "time": time.time()})
+        self._take_status(status)
+        self._evaluate()
+        while self.pending_eval:  # one per point this round passed
+            ray.wait([self.pending_eval[1]])
+            self._evaluate()
+
+    def _take_status(self, status: dict) -> None:
+        """Newer weights to every worker."""
+        version, weights, updates = status["weights"]
+        if version > self.version:
+            self.version, self.weights, self.weights_updates = version, weights, updates
+            for worker in self.workers:
+                worker.set_weights.remote(version, weights)
+        self.status = status
+
     def _poll_learner(self) -> None:
         """Newer weights to every worker and train records, from one status call at a time
         (asking more often would only take the learner's time)."""
@@ -265,16 +313,11 @@ class Run:
         if self.poll is not None and _ready(self.poll):
             status = ray.get(self.poll)
             self.poll = None
-            version, weights = status["weights"]
-            if version > self.version:
-                self.version, self.weights = version, weights
-                for worker in self.workers:
-                    worker.set_weights.remote(version, weights)
             metrics = status["last_metrics"]
             if metrics and metrics["updates"] != self.status.get("last_metrics", {}).get("updates"):
                 self.log.write({**metrics, "kind": "train", "env_step": self.env_steps,
                                 "time": time.time()})
-            self.status = status
+            self._take_status(status)
         if self.poll is None and time.monotonic() >= self.next_poll:
             self.poll = self.learner.status.remote()
             self.next_poll = time.monotonic() + LEARNER_POLL_S
@@ -285,13 +328,14 @@ class Run:
             self.phase, task = phase, self.schedule.phases[phase][0]
             for worker in self.workers:
                 worker.set_task.remote(task)
-            self.learner.task_boundary.remote()
+            if not self.config.run.lockstep:  # lockstep: told with the next updates
+                self.learner.task_boundary.remote(phase)
             self.log.write({"kind": "phase", "env_step": self.env_steps, "task": task, "phase": phase})
 
     def _evaluate(self) -> None:
         total = self.schedule.total_steps
         if self.pending_eval and _ready(self.pending_eval[1]):
-            point, ref, groups, version, actors = self.pending_eval
+            point, ref, groups, launched, actors = self.pending_eval
             self.pending_eval = None
             try:
                 results = ray.get(ref)
@@ -305,8 +349,7 @@ class Run:
                                 "success": successes / episodes})
             self.collected = {}
             for record in results:
-                self.log.write({"kind": "eval", "env_step": point, **record,
-                                "policy_version": version})
+                self.log.write({"kind": "eval", "env_step": point, **record, **launched})
                 self.latest_success[record["task"]] = record["success"]
             if point >= total:
                 self.done = True
@@ -319,8 +362,12 @@ class Run:
             # worker may have taken newer weights).
             actors = {key: [w.get(key) for w in self.worker_state]
                       for key in ("version", "task", "pid")}
+            # env_step is the nominal point; what the run had reached, and the weights' age,
+            # show the lag.
+            launched = {"policy_version": self.version, "updates": self.weights_updates,
+                        "actual_env_step": self.env_steps}
             self.pending_eval = (point, self.evaluator.evaluate.remote(self.weights), groups,
-                                 self.version, actors)
+                                 launched, actors)
             self.next_eval = (point // self.config.eval.every + 1) * self.config.eval.every
             if point >= total:
                 self.next_eval = total + 1  # only the final one is left

@@ -13,7 +13,6 @@ monotonically increasing version; checkpoints hold model, optimisers, counters a
 import json
 import logging
 import os
-import threading
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -32,15 +31,16 @@ KEEP_CHECKPOINTS = 2
 
 
 class FilePublisher:
-    """Writes the acting weights to DIR/policy.pt atomically: {"version", "state"}."""
+    """Writes the acting weights to DIR/policy.pt atomically: {"version", "state", "updates"}
+    (the learner's update count when they were published)."""
 
     def __init__(self, directory: Path):
         self.path = Path(directory) / "policy.pt"
         self.path.parent.mkdir(parents=True, exist_ok=True)
 
-    def __call__(self, version: int, state: dict[str, torch.Tensor]) -> None:
+    def __call__(self, version: int, state: dict[str, torch.Tensor], updates: int) -> None:
         tmp = self.path.with_suffix(".tmp")
-        torch.save({"version": version, "state": state}, tmp)
+        torch.save({"version": version, "state": state, "updates": updates}, tmp)
         os.replace(tmp, self.path)
 
 
@@ -79,10 +79,14 @@ class Learner:
             for module in (self.agent.world_model.encoder, self.agent.world_model.decoder):
                 module.compile()  # in place: state_dict keys and loaded weights stay the module's
         self.publish = publisher or FilePublisher(self.run_dir / "weights")
-        self.counters = {"updates": 0, "version": 0, "replayed_steps": 0}
+        # phase: the task phase the L2 anchor was taken in (0: none yet)
+        self.counters = {"updates": 0, "version": 0, "replayed_steps": 0, "phase": 0}
         self._env_steps = 0  # env steps the replay server had received when last asked
-        self._boundary = threading.Event()  # set from another thread, applied between updates
+        self._phase = 0  # the latest phase announced, from another thread; applied between updates
         self.last_metrics: dict = {}  # the latest logged record
+        self.last_window: dict = {}  # its metrics
+        self.records: list[dict] = []  # records logged since `train` last returned them
+        self._window, self._window_start, self._waited = defaultdict(list), time.monotonic(), 0.0
         self.checkpoints = self.run_dir / "checkpoints"
         self.checkpoints.mkdir(exist_ok=True)
         self._resume()
@@ -102,41 +106,60 @@ class Learner:
             ) -> dict[str, float]:
         """Trains until max_updates (total, across resumes) or should_stop(); returns the last
         logged window's metrics."""
-        cfg, lcfg = self.config, self.config.learner
+        cfg = self.config
         steps_per_batch = cfg.batch_size * cfg.batch_length
-        window, last = defaultdict(list), {}
-        window_start, waited = time.monotonic(), 0.0
-        with self.replay.sample(cfg.batch_size, cfg.batch_length, prefetch=lcfg.prefetch) as batches:
+        with self.replay.sample(cfg.batch_size, cfg.batch_length,
+                                prefetch=cfg.learner.prefetch) as batches:
             while not should_stop() and (max_updates is None or self.counters["updates"] < max_updates):
                 t0 = time.monotonic()
                 env_steps = self._wait_for_ratio(steps_per_batch, should_stop)
                 if env_steps is None:
                     break
                 batch = self._to_device(next(batches))
-                waited += time.monotonic() - t0
-                if self._boundary.is_set():
-                    self._boundary.clear()
-                    self.agent.task_boundary()
-                metrics = self._train(batch)
-                self.counters["updates"] += 1
-                self.counters["replayed_steps"] += steps_per_batch
-                for k, v in metrics.items():
-                    window[k].append(v)
-                updates = self.counters["updates"]
-                if updates % lcfg.publish_every == 0:
-                    self.publish_weights()
-                if updates % lcfg.checkpoint_every == 0:
-                    self.save_checkpoint()
-                if updates % lcfg.log_every == 0:
-                    elapsed = time.monotonic() - window_start
-                    last = {k: float(np.mean(v)) for k, v in window.items()}
-                    last.update(updates_per_s=len(window["world_model_loss"]) / elapsed,
-                                replay_wait_fraction=waited / elapsed,
-                                train_ratio=self.counters["replayed_steps"] / max(env_steps, 1))
-                    self._log(last)
-                    window, window_start, waited = defaultdict(list), time.monotonic(), 0.0
+                self._waited += time.monotonic() - t0
+                self._update(batch, env_steps)
         self.save_checkpoint()
-        return last
+        return self.last_window
+
+    def train(self, updates: int, env_steps: int, phase: int) -> list[dict]:
+        """Lockstep (`run.lockstep`): exactly `updates` updates now, on batches drawn after
+        the call starts, with no pacing of its own (the caller counts what `env_steps` earn),
+        in task `phase`. Returns the train records logged meanwhile."""
+        self.task_boundary(phase)
+        logged = len(self.records)
+        if updates > 0:
+            cfg = self.config
+            with self.replay.sample(cfg.batch_size, cfg.batch_length, num_batches=updates,
+                                    prefetch=cfg.learner.prefetch) as batches:
+                for batch in batches:
+                    self._update(self._to_device(batch), env_steps)
+        new, self.records = self.records[logged:], []
+        return new
+
+    def _update(self, batch: dict[str, torch.Tensor], env_steps: int) -> None:
+        """One update, then whatever falls due after it: publishing, a checkpoint, a log."""
+        lcfg = self.config.learner
+        if self._phase > self.counters["phase"]:
+            self.counters["phase"] = self._phase
+            self.agent.task_boundary()
+        for k, v in self._train(batch).items():
+            self._window[k].append(v)
+        self.counters["updates"] += 1
+        self.counters["replayed_steps"] += self.config.batch_size * self.config.batch_length
+        updates = self.counters["updates"]
+        if updates % lcfg.publish_every == 0:
+            self.publish_weights()
+        if updates % lcfg.checkpoint_every == 0:
+            self.save_checkpoint()
+        if updates % lcfg.log_every == 0:
+            elapsed = time.monotonic() - self._window_start
+            last = {k: float(np.mean(v)) for k, v in self._window.items()}
+            last.update(updates_per_s=len(self._window["world_model_loss"]) / elapsed,
+                        replay_wait_fraction=self._waited / elapsed,
+                        train_ratio=self.counters["replayed_steps"] / max(env_steps, 1))
+            self._log(last)
+            self.last_window = last
+            self._window, self._window_start, self._waited = defaultdict(list), time.monotonic(), 0.0
 
     def _wait_for_ratio(self, steps_per_batch: int, should_stop) -> int | None:
         """Blocks until one more update keeps replayed <= train_ratio x env steps received;
@@ -172,6 +195,8 @@ class Learner:
         with open(self.run_dir / "learner_metrics.jsonl", "a") as f:
             f.write(json.dumps(record) + "\n")
         self.last_metrics = record
+        if self.config.run.lockstep:
+            self.records.append(record)
         log.info("update %d: wm %.3f, imagined return %.3f, %.2f updates/s", record["updates"],
                  metrics.get("world_model_loss", float("nan")),
                  metrics.get("task_imagined_return", float("nan")), metrics["updates_per_s"])
@@ -183,13 +208,15 @@ class Learner:
 
     def publish_weights(self) -> int:
         self.counters["version"] += 1
-        self.publish(self.counters["version"], self.acting_weights())
+        self.publish(self.counters["version"], self.acting_weights(), self.counters["updates"])
         return self.counters["version"]
 
-    def task_boundary(self) -> None:
-        """The orchestrator's signal that the task changed (only the L2 baseline uses it).
-        Safe from another thread: it takes effect before the next update."""
-        self._boundary.set()
+    def task_boundary(self, phase: int) -> None:
+        """The orchestrator's word that training is in task `phase` (only the L2 baseline
+        uses it): a phase past the anchor's takes a new anchor before the next update. Said
+        again at every start, so a boundary a kill cut short is taken on resume (the anchor's
+        phase is checkpointed). Safe from another thread."""
+        self._phase = max(self._phase, phase)
 
     def _checkpoint_paths(self) -> list[Path]:
         return sorted(self.checkpoints.glob("learner-*.pt"))

@@ -3,7 +3,7 @@
     learner = RemoteLearner.options(num_cpus=1).remote(config.to_dict(), run_dir, address)
     done = learner.run.remote()                      # returns when stopped
     status = ray.get(learner.status.remote())        # counters, last metrics, weights
-    version, weights = status["weights"]             # weights: an ObjectRef
+    version, weights, updates = status["weights"]    # weights: an ObjectRef
     learner.stop.remote()
 
 Each published version is put into the object store once; actors receive it by reference, so
@@ -21,27 +21,38 @@ class LearnerActor:
     def __init__(self, config: dict, run_dir: str, replay_address: str, token: str | None = None,
                  connect_timeout: float = 60.0, threads: int = 1):
         torch.set_num_threads(threads)
-        self._latest: tuple[int, ray.ObjectRef | None] = (0, None)
+        self._latest: tuple[int, ray.ObjectRef | None, int] = (0, None, 0)
         self._stopping = False
         self.learner = Learner(Config(config), run_dir, replay_address, token=token,
                                publisher=self._publish, connect_timeout=connect_timeout)
 
-    def _publish(self, version: int, state: dict[str, torch.Tensor]) -> None:
-        self._latest = (version, ray.put(state))  # one assignment: readers see a whole pair
+    def _publish(self, version: int, state: dict[str, torch.Tensor], updates: int) -> None:
+        self._latest = (version, ray.put(state), updates)  # one assignment: readers see it whole
 
     def run(self, max_updates: int | None = None) -> dict:
         last = self.learner.run(max_updates, should_stop=lambda: self._stopping)
         self.learner.close()
         return last
 
+    def train(self, updates: int, env_steps: int, phase: int) -> dict:
+        """Lockstep: `updates` updates now (Learner.train); the status after them, with the
+        train records they logged as `records`."""
+        records = self.learner.train(updates, env_steps, phase)
+        return {**self.status(), "records": records}
+
+    def finish(self) -> None:
+        """Lockstep's end of `run`: a checkpoint, and the replay connection closed."""
+        self.learner.save_checkpoint()
+        self.learner.close()
+
     def status(self) -> dict:
         """Counters, the last logged metrics and `weights`: [version, ObjectRef of the acting
-        weights] (0, None before the first)."""
+        weights, the update count they were published at] (0, None, 0 before the first)."""
         return {**self.learner.counters, "last_metrics": self.learner.last_metrics,
                 "weights": list(self._latest)}
 
-    def task_boundary(self) -> None:
-        self.learner.task_boundary()
+    def task_boundary(self, phase: int) -> None:
+        self.learner.task_boundary(phase)
 
     def stop(self) -> None:
         """Ends `run` after the current update (it saves a checkpoint first)."""

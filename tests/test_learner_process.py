@@ -59,13 +59,36 @@ def test_trains_publishes_versions_and_resumes_exactly(replay, tmp_path):
 
     resumed = Learner(config, tmp_path, replay.address)
     # a resumed learner publishes its weights at once (version 3), so actors need not wait
-    assert resumed.counters == {"updates": 4, "version": 3, "replayed_steps": 4 * 64}
+    assert resumed.counters == {"updates": 4, "version": 3, "replayed_steps": 4 * 64, "phase": 0}
     assert torch.load(tmp_path / "weights" / "policy.pt", weights_only=False)["version"] == 3
     for key, value in resumed.agent.optimizers["world_model"].state_dict()["state"][0].items():
         torch.testing.assert_close(value, saved_adam[key], rtol=0, atol=0)
     resumed.run(max_updates=6)
     assert resumed.counters["updates"] == 6 and resumed.counters["version"] == 4
     resumed.close()
+
+
+def test_a_task_boundary_cut_short_by_a_stop_is_taken_on_resume(replay, tmp_path):
+    """The L2 baseline's anchor: a boundary announced just before a stop is taken after the
+    resume (Run.start announces the current phase at every start), and one already taken and
+    checkpointed is not taken again."""
+    config = load(["dreamerv2", "tiny"], TINY + ["train_ratio=1000", "l2.enabled=true"])
+    learner = Learner(config, tmp_path, replay.address)
+    learner.run(max_updates=2)
+    learner.task_boundary(1)  # the stop came before the next update
+    learner.close()
+    resumed = Learner(config, tmp_path, replay.address)
+    assert resumed.agent.anchor is None and resumed.counters["phase"] == 0
+    resumed.task_boundary(1)
+    resumed.run(max_updates=3)
+    assert resumed.agent.anchor is not None and resumed.counters["phase"] == 1
+    anchor = {k: v.clone() for k, v in resumed.agent.anchor.items()}
+    resumed.close()
+    again = Learner(config, tmp_path, replay.address)
+    again.task_boundary(1)
+    again.run(max_updates=4)
+    assert all(torch.equal(again.agent.anchor[k], v) for k, v in anchor.items())
+    again.close()
 
 
 def test_updates_are_paced_by_the_train_ratio(replay, tmp_path):

@@ -94,6 +94,11 @@ def test_a_run_trains_evaluates_switches_tasks_and_survives_a_dead_actor(tmp_pat
                     "steps_per_task": [STEPS] * 3}]
     evals = records(run_dir, "eval")
     assert all(set(r) == RECORD_KEYS["eval"] for r in evals)
+    # The lag is on record: the steps reached at the start (>= the nominal point) and the
+    # update count of the weights used (0 only for the untrained policy).
+    assert all(r["actual_env_step"] >= r["env_step"] for r in evals)
+    assert all((r["updates"] > 0) == (r["policy_version"] > 0) for r in evals)
+    assert max(r["updates"] for r in evals) > 0
     points = [0, STEPS, 2 * STEPS, 3 * STEPS]
     for index, task in enumerate(TASKS):  # every task at every evaluation point, once
         mine = [r for r in evals if r["task"] == task]
@@ -231,3 +236,25 @@ def test_a_replay_server_that_dies_mid_run_ends_it_in_one_line_with_a_failed_rec
     assert "Traceback" not in log, log[-3000:]
     assert log.strip().splitlines()[-1].startswith("cdreamer: error: replay server"), log[-2000:]
     assert records(run_dir, "status")[-1]["event"] == "failed"
+
+
+TIMINGS = ("time", "updates_per_s", "replay_wait_fraction")
+
+
+def _untimed(run_dir, kinds=("train", "eval", "replay", "collect", "phase", "actors")):
+    return [{k: v for k, v in r.items() if k not in TIMINGS and k != "pid"}
+            for r in records(run_dir) if r["kind"] in kinds]
+
+
+def test_two_lockstep_runs_of_one_seed_give_identical_records(tmp_path, log):
+    """run.lockstep: workers, learner and evaluator take turns, so a seed repeats exactly:
+    every train, eval, replay-composition and collect record equal (timings aside)."""
+    runs = [tmp_path / "a", tmp_path / "b"]
+    for run_dir in runs:
+        proc = train(run_dir, log, "run.lockstep=true", "seed=3")
+        assert proc.wait(timeout=400) == 0, output(log)[-3000:]
+    first, second = (_untimed(r) for r in runs)
+    kinds = [r["kind"] for r in first]
+    assert kinds.count("eval") == 3 * 4 and kinds.count("train") >= 5, kinds
+    assert {r["updates"] for r in first if r["kind"] == "train"} != {0}
+    assert first == second
