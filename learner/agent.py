@@ -10,6 +10,7 @@ from torch import nn
 
 from learner.behavior import ActorCritic, Plan2Explore, choose
 from learner.maths import disagreement, unimix
+from learner.nets import initialise
 from learner.world_model import WorldModel
 
 
@@ -102,6 +103,9 @@ class Agent(nn.Module):
             self.optimizers[f"{name}_critic"] = _adam(b.critic.parameters(), bc.critic_lr, bc.eps)
         if self.explore is not None:
             self.optimizers["ensemble"] = _adam(self.explore.parameters(), p2e.lr, wm.eps)
+        initialise(self, config.model.init)
+        for b in behaviors:  # the slow critics start as copies of the re-initialised critics
+            b.slow_critic.load_state_dict(b.critic.state_dict())
         self.register_buffer("updates", torch.zeros((), dtype=torch.long))
         self.anchor: dict[str, torch.Tensor] | None = None  # L2 baseline: previous task's weights
 
@@ -161,12 +165,13 @@ class Agent(nn.Module):
         if self.explore is None:
             return [("task", self.task_behavior, extrinsic)]
         intrinsic = lambda feat, actions: self.explore.intrinsic(feat, actions)
+        # The explorer's reward, as DreamerV2's Plan2Explore._intr_reward (expl_intr_scale and
+        # expl_extr_scale); with separate policies the task actor learns the task reward alone.
+        mixed = lambda feat, actions: (p2e.intrinsic * intrinsic(feat, actions)
+                                       + p2e.extrinsic * extrinsic(feat, actions))
         if self.explore_behavior is None:
-            mixed = lambda feat, actions: (p2e.intrinsic * intrinsic(feat, actions)
-                                           + p2e.extrinsic * extrinsic(feat, actions))
             return [("task", self.task_behavior, mixed)]
-        return [("task", self.task_behavior, extrinsic),
-                ("explore", self.explore_behavior, intrinsic)]
+        return [("task", self.task_behavior, extrinsic), ("explore", self.explore_behavior, mixed)]
 
     def _step(self, name: str, loss: torch.Tensor, module: nn.Module) -> torch.Tensor:
         if not torch.isfinite(loss):  # before the step, so no weight is ever made non-finite
@@ -177,6 +182,10 @@ class Agent(nn.Module):
         clip = self.config.world_model.clip if name in ("world_model", "ensemble") \
             else self.config.behavior.clip
         norm = nn.utils.clip_grad_norm_(module.parameters(), clip)
+        decay = self.config.model.weight_decay
+        if decay:  # DreamerV2's: w <- (1 - wd) w before the Adam step, not scaled by the lr
+            with torch.no_grad():
+                torch._foreach_mul_([p for p in module.parameters()], 1.0 - decay)
         optimizer.step()
         return norm
 

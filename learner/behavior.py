@@ -2,8 +2,8 @@
 
 Imagined trajectories: states s_0..s_H [H+1, N, ...] from N start states (every valid
 posterior of the batch); action[t] is taken in s_t; reward[t] and cont[t] belong to arriving
-at s_t. The returns ignore index 0 (maths.lambda_return); cont[0], the start's own
-discount * (1 - is_terminal), enters the loss weights.
+at s_t. cont[0], the start's own discount * (1 - is_terminal), enters the loss weights; how
+the returns index reward and cont is `behavior.returns` (maths.imagined_targets).
 """
 
 import copy

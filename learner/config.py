@@ -146,6 +146,8 @@ def validate(config: Config) -> Config:
         "batch_length": config.batch_length > 1,
         "model.act": config.model.act in ("elu", "silu"),
         "model.unimix": 0 <= config.model.unimix < 1,
+        "model.init": config.model.init in ("glorot_uniform", "trunc_normal", "torch"),
+        "model.weight_decay": 0 <= config.model.weight_decay < 1,
         "world_model.kl": config.world_model.kl in ("balance", "free_bits"),
         "world_model.recon": config.world_model.recon in ("gaussian", "mse"),
         "world_model.reward_head": config.world_model.reward_head in HEAD_OUTPUTS,

@@ -31,6 +31,36 @@ def obs_kind(shape: tuple[int, ...], dtype: str) -> str:
                      "images, integer grids or float vectors")
 
 
+TRUNC_NORMAL_STD = 0.87962566103423978  # std of a unit normal truncated to [-2, 2]
+
+
+def initialise(module: nn.Module, scheme: str) -> None:
+    """Re-initialises the weights of every linear and convolution below `module` (`model.init`):
+    glorot_uniform (DreamerV2's Keras default) or trunc_normal (DreamerV3's fan-average
+    truncated normal), biases zero; torch keeps PyTorch's own. Zero-initialised output layers
+    (the two-hot heads) stay zero, embeddings keep theirs."""
+    if scheme == "torch":
+        return
+    with torch.no_grad():
+        for layer in module.modules():
+            weight = getattr(layer, "weight", None)
+            if isinstance(layer, nn.Embedding) or weight is None or weight.dim() < 2 \
+                    or not weight.any():
+                continue
+            if weight.dim() == 3:  # EnsembleLinear: [K, I, O], each member on its own
+                fan_in, fan_out = weight.shape[1], weight.shape[2]
+            else:
+                fan_in, fan_out = nn.init._calculate_fan_in_and_fan_out(weight)
+            if scheme == "glorot_uniform":
+                limit = math.sqrt(6.0 / (fan_in + fan_out))
+                weight.uniform_(-limit, limit)
+            else:
+                std = math.sqrt(2.0 / (fan_in + fan_out)) / TRUNC_NORMAL_STD
+                nn.init.trunc_normal_(weight, 0.0, std, -2 * std, 2 * std)
+            if getattr(layer, "bias", None) is not None:
+                layer.bias.zero_()
+
+
 def dense(inp: int, out: int, norm: bool, act: str) -> nn.Sequential:
     return nn.Sequential(nn.Linear(inp, out, bias=not norm),
                          *([nn.LayerNorm(out)] if norm else []), ACTIVATIONS[act]())

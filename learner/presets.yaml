@@ -27,6 +27,8 @@ defaults:
     norm: true             # LayerNorm in MLPs and CNNs
     act: elu               # elu | silu
     unimix: 0.0            # uniform mix of the latent categoricals
+    init: glorot_uniform   # weights: glorot_uniform (DreamerV2) | trunc_normal (DreamerV3) | torch; biases zero
+    weight_decay: 1.0e-6   # every optimiser: w <- (1 - wd) w before each step (DreamerV2's; DreamerV3: 0)
   world_model:
     lr: 1.0e-4
     eps: 1.0e-5
@@ -110,7 +112,7 @@ dreamerv2:
 dreamerv3:
   algo: dreamerv3
   batch_length: 64
-  model: {act: silu, unimix: 0.01}
+  model: {act: silu, unimix: 0.01, init: trunc_normal, weight_decay: 0.0}
   world_model: {kl: free_bits, kl_free: 1.0, recon: mse, reward_head: symlog_twohot,
                 reward_clip: identity, lr: 1.0e-4, eps: 1.0e-8, clip: 1000.0}
   behavior:

@@ -835,3 +835,54 @@ def test_separate_policies_collect_with_the_explorer_and_evaluate_the_task_actor
     # One actor (the default): both roles use it, and it is published once.
     single = make_agent("vector", "p2e").policy()
     assert not any(k.startswith("task_actor.") for k in single.state_dict())
+
+
+def test_separate_explorer_learns_the_mixed_reward_and_the_task_actor_the_task_reward():
+    """DreamerV2's Plan2Explore reward, expl_intr_scale x r_i + expl_extr_scale x r_e, is the
+    explorer's also with separate policies; the task actor's is the task reward alone."""
+    agent = make_agent("vector", "p2e", overrides=["plan2explore.separate_policies=true",
+                                                   "plan2explore.intrinsic=0.3",
+                                                   "plan2explore.extrinsic=0.7"])
+    feat = torch.randn(6, 5, agent.world_model.rssm.feat_dim)
+    actions = F.one_hot(torch.randint(0, A, (6, 5)), A).float()
+    rewards = {name: fn(feat, actions) for name, _, fn in agent._behaviors()}
+    with torch.no_grad():
+        extrinsic = agent.world_model.reward_head(feat)
+        intrinsic = agent.explore.intrinsic(feat, actions)
+        torch.testing.assert_close(rewards["task"], extrinsic)
+        torch.testing.assert_close(rewards["explore"], 0.3 * intrinsic + 0.7 * extrinsic)
+
+
+@pytest.mark.parametrize("scheme", ["glorot_uniform", "trunc_normal"])
+def test_weights_are_initialised_as_the_authors_do(scheme):
+    agent = make_agent("vector", "dreamerv3", overrides=[f"model.init={scheme}"])
+    layer = agent.world_model.rssm.gru.project  # a [3 x 128, 128 + 128] linear
+    fan_in, fan_out = layer.weight.shape[1], layer.weight.shape[0]
+    w = layer.weight.detach()
+    if scheme == "glorot_uniform":
+        limit = math.sqrt(6 / (fan_in + fan_out))
+        assert w.abs().max() <= limit and w.std() == pytest.approx(limit / math.sqrt(3), rel=0.05)
+    else:
+        std = math.sqrt(2 / (fan_in + fan_out)) / 0.87962566103423978
+        assert w.abs().max() <= 2 * std and w.std() == pytest.approx(std * 0.87962566, rel=0.05)
+    assert all(not m.bias.any() for m in agent.modules()
+               if isinstance(m, torch.nn.Linear) and m.bias is not None)
+    assert not agent.world_model.reward_head.net[-1].weight.any()  # two-hot heads stay zero
+    critic, slow = agent.task_behavior.critic, agent.task_behavior.slow_critic
+    assert _equal(_params(critic), _params(slow))
+
+
+def test_weight_decay_shrinks_every_weight_before_the_adam_step():
+    """DreamerV2's optimiser: w <- (1 - wd) w, then Adam, so the difference between updates
+    with and without decay is -wd x w (the gradient is taken before the decay)."""
+    results = []
+    for decay in (0.0, 0.01):
+        agent = make_agent("vector", "dreamerv2", overrides=[f"model.weight_decay={decay}"])
+        before = _params(agent.world_model)
+        torch.manual_seed(0)
+        agent.update(make_batch())
+        results.append(_params(agent.world_model))
+    for w0, plain, decayed in zip(before, *results):
+        torch.testing.assert_close(decayed - plain, -0.01 * w0, rtol=1e-4, atol=1e-6)
+    assert load(["dreamerv2"]).model.weight_decay == 1e-6
+    assert load(["dreamerv3"]).model.weight_decay == 0.0
