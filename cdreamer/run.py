@@ -151,14 +151,16 @@ class Run:
         self.evaluator = RemoteEvaluator.options(num_cpus=0).remote(
             list(self.schedule.tasks), config, run.obs_mode, run.time_limit, self.action_dim,
             cfg.eval.episodes, cfg.seed)
-        self.learner_done = None if run.lockstep else self.learner.run.remote()
-        self.learner.task_boundary.remote(self.phase)  # again: a kill may have cut it short
+        # The phase is announced again at every start: a kill may have cut a boundary short.
+        self.learner_done = None if run.lockstep else self.learner.run.remote(phase=self.phase)
         evals = [r["env_step"] for r in read_records(self.log.path) if r["kind"] == "eval"]
         self.next_eval = max(evals) + cfg.eval.every if evals else 0
         self.version, self.weights, self.weights_updates, self.pending_eval = 0, None, 0, None
         self.done = bool(evals) and max(evals) >= self.schedule.total_steps
         self.runs = {} if run.lockstep else {
             w.run.remote(run.chunk_steps): i for i, w in enumerate(self.workers)}
+        if run.lockstep and self.env_steps:  # resumed: its learner's weights and update count
+            self._take_status(self._learner_call(self.learner.status.remote()))
         self.poll, self.next_poll = None, 0.0  # the learner's status, asked every LEARNER_POLL_S
         self.status, self.latest_success, self.worker_state = {}, {}, [{} for _ in self.workers]
         self.collected: dict[str, list] = {}  # task -> [episodes, return sum, successes] since the last eval
@@ -280,21 +282,25 @@ class Run:
         cfg = self.config
         earned = int(max(0, self.env_steps - cfg.replay.prefill) * cfg.train_ratio
                      // (cfg.batch_size * cfg.batch_length))
-        if earned <= self.status.get("updates", 0):
-            return  # nothing earned yet; the learner may still be waiting for a first episode
-        try:
-            status = ray.get(self.learner.train.remote(
-                earned - self.status.get("updates", 0), self.env_steps, self.phase))
-        except ray.exceptions.RayError as e:
-            raise RunError(f"the learner stopped: {cause(e)}") from None
-        for record in status.pop("records"):
-            self.log.write({**record, "kind": "train", "env_step": self.env_steps,
-                            "time": time.time()})
-        self._take_status(status)
+        # Nothing earned yet: the learner may still be waiting for a first episode.
+        if earned > self.status.get("updates", 0):
+            self._take_status(self._learner_call(self.learner.train.remote(
+                earned, self.env_steps, self.phase)))
         self._evaluate()
         while self.pending_eval:  # one per point this round passed
             ray.wait([self.pending_eval[1]])
             self._evaluate()
+
+    def _learner_call(self, ref) -> dict:
+        """Lockstep: the learner's status from `ref`, its train records logged."""
+        try:
+            status = ray.get(ref)
+        except ray.exceptions.RayError as e:
+            raise RunError(f"the learner stopped: {cause(e)}") from None
+        for record in status.pop("records", []):
+            self.log.write({**record, "kind": "train", "env_step": self.env_steps,
+                            "time": time.time()})
+        return status
 
     def _take_status(self, status: dict) -> None:
         """Newer weights to every worker."""
@@ -355,8 +361,10 @@ class Run:
                 self.done = True
         point = min(self.next_eval, total)
         # Not before the learner's first status: after a resume, a point already due would
-        # otherwise be evaluated with the fresh evaluator's untrained policy.
-        if self.pending_eval is None and self.status and self.env_steps >= point and not self.done:
+        # otherwise be evaluated with the fresh evaluator's untrained policy (lockstep asks
+        # for it at a resume's start, so a fresh run's first points are the untrained policy's).
+        ready = self.status or self.config.run.lockstep
+        if self.pending_eval is None and ready and self.env_steps >= point and not self.done:
             groups = self.replay.info(group_by="task")["steps_by_group"]
             # The actors as they are at the point, not when the evaluation ends (by then a
             # worker may have taken newer weights).
@@ -423,8 +431,14 @@ class Run:
 
 
 def run_config(run_dir: Path) -> Config:
-    """The config snapshot a run dir holds (config.yaml), merged onto the defaults."""
-    return from_snapshot(yaml.safe_load((Path(run_dir) / "config.yaml").read_text()))
+    """The config snapshot a run dir holds (config.yaml); ValueError naming the file if it is
+    not one this version can continue."""
+    path = Path(run_dir) / "config.yaml"
+    try:
+        return from_snapshot(yaml.safe_load(path.read_text()))
+    except (yaml.YAMLError, ValueError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ValueError(f"{path}: {first}") from None
 
 
 def trial_bundles(config: Config) -> list[dict]:

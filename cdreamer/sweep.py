@@ -125,10 +125,7 @@ def refuse_changed(todo: list[tuple[Path, Config]]) -> None:
     """Raises ValueError at the first trial whose run dir holds a run of another config."""
     for run_dir, config in todo:
         if (run_dir / "config.yaml").exists() and (run_dir / "metrics.jsonl").exists():
-            try:
-                old = run_config(run_dir)
-            except ValueError as e:  # e.g. a key since renamed: resuming it would fail too
-                raise ValueError(f"{run_dir / 'config.yaml'}: {e}") from None
+            old = run_config(run_dir)  # ValueError naming the file: resuming it would fail too
             mismatch = config_mismatch(run_dir, old, config)
             if mismatch:
                 raise ValueError(mismatch)

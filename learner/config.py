@@ -108,9 +108,23 @@ def load(presets: Iterable[str] = (), overrides: Iterable[str] = (),
     return validate(Config(data))
 
 
+def _keys(data: Mapping, where: str = "") -> set[str]:
+    return {k for key, value in data.items() for k in (
+        _keys(value, f"{where}{key}.") if isinstance(value, Mapping) else [f"{where}{key}"])}
+
+
 def from_snapshot(snapshot: Mapping, overrides: Iterable[str] = (), path: Path = PRESETS) -> Config:
-    """A config a run saved (`to_dict()`), merged onto the defaults and checked again."""
+    """A config a run saved (`to_dict()`), checked again. It must hold every key: a snapshot
+    without some was made by an older version, whose behaviour for them today's defaults
+    need not reproduce (issue 16 added loss settings whose defaults are DreamerV2's)."""
+    if not isinstance(snapshot, Mapping):
+        raise ValueError(f"expected a mapping of settings, got {type(snapshot).__name__}")
     data = yaml.safe_load(path.read_text())["defaults"]
+    missing = sorted(_keys(data) - _keys(snapshot))
+    if missing:
+        more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
+        raise ValueError(f"made by an older version of continual-dreamer (no {', '.join(missing[:5])}"
+                         f"{more}); this version cannot continue it")
     _merge(data, snapshot, "")
     for text in overrides:
         _merge(data, parse_override(text), "")

@@ -246,7 +246,8 @@ class Learner:
         torch.set_rng_state(state["torch_rng"])
         np.random.set_state(state["numpy_rng"])
         log.info("resumed from %s at update %d", paths[-1], self.counters["updates"])
-        self.publish_weights()  # actors act with the resumed policy, not at random
+        if self.counters["updates"]:  # actors act with the resumed policy (none yet: at random)
+            self.publish_weights()
 
     def close(self) -> None:
         self.replay.close()

@@ -29,15 +29,18 @@ class LearnerActor:
     def _publish(self, version: int, state: dict[str, torch.Tensor], updates: int) -> None:
         self._latest = (version, ray.put(state), updates)  # one assignment: readers see it whole
 
-    def run(self, max_updates: int | None = None) -> dict:
+    def run(self, max_updates: int | None = None, phase: int = 0) -> dict:
+        """Trains until stopped, in task `phase` (the L2 baseline's boundaries)."""
+        self.learner.task_boundary(phase)
         last = self.learner.run(max_updates, should_stop=lambda: self._stopping)
         self.learner.close()
         return last
 
-    def train(self, updates: int, env_steps: int, phase: int) -> dict:
-        """Lockstep: `updates` updates now (Learner.train); the status after them, with the
-        train records they logged as `records`."""
-        records = self.learner.train(updates, env_steps, phase)
+    def train(self, until: int, env_steps: int, phase: int) -> dict:
+        """Lockstep: the updates that bring the count to `until` (Learner.train; none if it
+        is there already, e.g. resumed past it); the status after them, with the train
+        records they logged as `records`."""
+        records = self.learner.train(until - self.learner.counters["updates"], env_steps, phase)
         return {**self.status(), "records": records}
 
     def finish(self) -> None:

@@ -37,3 +37,14 @@ def test_presets_apply_left_to_right_and_overrides_last():
 def test_bad_settings_name_the_key(presets, overrides, message):
     with pytest.raises(ValueError, match=message):
         load(presets, overrides)
+
+
+def test_a_snapshot_from_an_older_version_is_refused_naming_what_it_lacks():
+    from learner.config import from_snapshot
+    snapshot = load(["minigrid3-cpu"]).to_dict()
+    assert from_snapshot(snapshot).to_dict() == snapshot
+    del snapshot["behavior"]["critic_target"], snapshot["model"]["hidden"]
+    with pytest.raises(ValueError, match=r"older version.*behavior.critic_target, model.hidden"):
+        from_snapshot(snapshot)
+    with pytest.raises(ValueError, match="expected a mapping"):
+        from_snapshot("just a string")

@@ -199,3 +199,11 @@ def test_the_learner_and_each_worker_take_their_own_bundle():
             group, placement_group_capture_child_tasks=True)).remote([b["CPU"] for b in bundles]))
     finally:
         ray.shutdown()
+
+
+@pytest.mark.parametrize("text", ["a: [", "", "just a string"])
+def test_a_corrupt_config_snapshot_is_one_error_naming_the_file(tmp_path, text):
+    from cdreamer.run import run_config
+    (tmp_path / "config.yaml").write_text(text)
+    with pytest.raises(ValueError, match=str(tmp_path / "config.yaml")):
+        run_config(tmp_path)

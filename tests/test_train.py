@@ -258,3 +258,32 @@ def test_two_lockstep_runs_of_one_seed_give_identical_records(tmp_path, log):
     assert kinds.count("eval") == 3 * 4 and kinds.count("train") >= 5, kinds
     assert {r["updates"] for r in first if r["kind"] == "train"} != {0}
     assert first == second
+    evals = [r for r in first if r["kind"] == "eval"]
+    assert all(r["actual_env_step"] - r["env_step"] <= ROUND for r in evals)  # each in its round
+    assert [r["policy_version"] for r in evals[:3]] == [0, 0, 0]  # point 0: untrained
+
+
+# A lockstep round's env steps: every env one chunk, plus the episodes it finishes.
+ROUND = 2 * 4 * (10 + 40)
+
+
+def test_a_lockstep_run_resumes_with_its_learner_count_and_weights(tmp_path, log):
+    """After a stop and `resume`, lockstep trains only the updates still earned (the train
+    ratio holds), the workers get the resumed weights, and every evaluation is on time."""
+    run_dir = tmp_path / "run"
+    proc = train(run_dir, log, "run.lockstep=true")
+    wait_for(run_dir, lambda rs: evaluated(STEPS)(rs) and any(r["kind"] == "train" for r in rs),
+             proc)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(120) == 0, output(log)
+    proc = cdreamer("resume", str(run_dir), *SHORT, log=log)
+    assert proc.wait(300) == 0, output(log)
+    trains = records(run_dir, "train")
+    updates = [r["updates"] for r in trains]
+    assert updates == sorted(set(updates)), updates  # none done twice
+    assert all(r["train_ratio"] <= 2 * (1 + 64 / r["env_step"]) for r in trains)
+    evals = records(run_dir, "eval")
+    assert [r["env_step"] for r in evals if r["task"] == TASKS[0]] == [0, STEPS, 2 * STEPS, 3 * STEPS]
+    assert all(r["actual_env_step"] - r["env_step"] <= ROUND for r in evals)
+    resumed_at = next(r for r in records(run_dir, "status") if r["event"] == "resumed")["env_step"]
+    assert all(r["policy_version"] > 0 for r in evals if r["env_step"] > resumed_at)
