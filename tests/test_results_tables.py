@@ -30,7 +30,8 @@ def live_run(run_dir: Path, method: str, seed: int, curves: dict[str, list[float
             for i, value in enumerate(values):
                 log.write({"kind": "eval", "env_step": 50 * i, "task": task, "task_index": task_index,
                            "episodes": 10, "success": min(1.0, value + 0.05 * seed),
-                           "return": value, "policy_version": i})
+                           "return": value, "policy_version": i, "updates": 10 * i,
+                           "actual_env_step": 50 * i})
     return run_dir
 
 
