@@ -12,7 +12,7 @@ from learner.agent import Agent
 from learner.config import load
 
 CELLS, LIMIT, LEFT, RIGHT = 5, 12, 0, 1
-SMALL = ["model.deter=64", "model.units=64", "model.layers=1", "model.stoch=8",
+SMALL = ["model.deter=64", "model.hidden=64", "model.units=64", "model.layers=1", "model.stoch=8",
          "model.classes=8", "model.embed=32", "batch_size=16", "batch_length=12",
          "behavior.horizon=8", "behavior.discount=0.9", "world_model.lr=1e-3",
          "behavior.actor_lr=1e-3", "behavior.critic_lr=1e-3", "behavior.slow_critic_every=10"]
