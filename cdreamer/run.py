@@ -298,9 +298,11 @@ class Run:
         except ray.exceptions.RayError as e:
             raise RunError(f"the learner stopped: {cause(e)}") from None
         for record in status.pop("records", []):
-            self.log.write({**record, "kind": "train", "env_step": self.env_steps,
-                            "time": time.time()})
+            self._log_train(record)
         return status
+
+    def _log_train(self, record: dict) -> None:
+        self.log.write({**record, "kind": "train", "env_step": self.env_steps, "time": time.time()})
 
     def _take_status(self, status: dict) -> None:
         """Newer weights to every worker."""
@@ -321,8 +323,7 @@ class Run:
             self.poll = None
             metrics = status["last_metrics"]
             if metrics and metrics["updates"] != self.status.get("last_metrics", {}).get("updates"):
-                self.log.write({**metrics, "kind": "train", "env_step": self.env_steps,
-                                "time": time.time()})
+                self._log_train(metrics)
             self._take_status(status)
         if self.poll is None and time.monotonic() >= self.next_poll:
             self.poll = self.learner.status.remote()

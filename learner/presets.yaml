@@ -171,7 +171,8 @@ minihack8:
   eval: {every: 50000}
 
 # CPU scale for 2 cores: symbolic observations, the tiny model, small budgets. minigrid3-cpu
-# takes 12-40 min per run on 2 cores (15k updates of 4 x 16 at 5-12/s); the smallest variant of
+# takes about an hour per run in lockstep with two runs side by side on 2 cores (15k updates of
+# 4 x 16 at 4-7/s); the smallest variant of
 # each task (random success in its own time limit: 8 % DoorKey-5x5, 20 % / 8 % the two crossings).
 # DoorKey gets 50k steps: its reward is found after ~4.5k updates (36-40k steps at ratio 8); the
 # crossings 35k each (in 20k a reservoir buffer held too little of them to learn them in their
