@@ -50,7 +50,7 @@ def test_the_recursion_equals_the_papers_sum(rho_bar, c_bar):
     discounts = 0.95 * (torch.rand(B, T, generator=g, dtype=torch.float64) > 0.2)
     values = torch.randn(B, T, generator=g, dtype=torch.float64)
     bootstrap = torch.randn(B, generator=g, dtype=torch.float64)
-    vs, _ = vtrace(mu, pi, rewards, discounts, values, bootstrap, rho_bar, c_bar)
+    vs, _ = vtrace(mu, pi, rewards, discounts, values, bootstrap, rho_bar=rho_bar, c_bar=c_bar)
     torch.testing.assert_close(vs, closed_form(mu, pi, rewards, discounts, values, bootstrap,
                                                rho_bar, c_bar))
 
@@ -78,6 +78,51 @@ def test_on_policy_the_targets_are_n_step_returns_cut_at_episode_ends():
     torch.testing.assert_close(vs[0, 2], rewards[0, 2])  # it ended there: nothing after counts
     next_returns = torch.cat([returns[:, 1:], bootstrap[:, None]], 1)
     torch.testing.assert_close(adv, rewards + discounts * next_returns - values)
+
+
+def test_a_masked_transition_cuts_the_unroll_into_two_independent_ones():
+    # Transition 2 joins an episode's last observation (truncated) to the next episode's first:
+    # masked, the targets before it bootstrap from V_2, and those after it are unchanged.
+    g = torch.Generator().manual_seed(3)
+    B, T = 2, 6
+    mu, pi, rewards, values = (torch.randn(B, T, generator=g, dtype=torch.float64) for _ in range(4))
+    discounts = torch.full((B, T), 0.9, dtype=torch.float64)
+    bootstrap = torch.randn(B, generator=g, dtype=torch.float64)
+    mask = torch.ones(B, T)
+    mask[:, 2] = 0
+    vs, adv = vtrace(mu, pi, rewards, discounts, values, bootstrap, mask)
+    head, _ = vtrace(mu[:, :2], pi[:, :2], rewards[:, :2], discounts[:, :2], values[:, :2],
+                     values[:, 2])
+    tail, tail_adv = vtrace(mu[:, 3:], pi[:, 3:], rewards[:, 3:], discounts[:, 3:], values[:, 3:],
+                            bootstrap)
+    torch.testing.assert_close(vs[:, :2], head)
+    torch.testing.assert_close(vs[:, 3:], tail)
+    torch.testing.assert_close(adv[:, 3:], tail_adv)
+    torch.testing.assert_close(vs[:, 2], values[:, 2])  # its own target: its value
+    assert (adv[:, 2] == 0).all()
+    # whatever the masked transition's reward, nothing changes
+    rewards[:, 2] = 1e6
+    torch.testing.assert_close(vtrace(mu, pi, rewards, discounts, values, bootstrap, mask)[0], vs)
+
+
+def test_masked_losses_ignore_the_masked_steps():
+    g = torch.Generator().manual_seed(4)
+    logits, behaviour = torch.randn(2, 3, 4, generator=g), torch.randn(2, 3, 4, generator=g)
+    values, targets = torch.randn(2, 3, generator=g), torch.randn(2, 3, generator=g)
+    actions = torch.randint(0, 4, (2, 3), generator=g)
+    mask = torch.tensor([[1.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    keep = mask.bool()
+    cases = [
+        (policy_gradient_loss, (logits, actions, targets), (logits[keep][None], actions[keep][None],
+                                                            targets[keep][None])),
+        (baseline_loss, (values, targets), (values[keep][None], targets[keep][None])),
+        (entropy_loss, (logits,), (logits[keep][None],)),
+        (policy_cloning_loss, (behaviour, logits), (behaviour[keep][None], logits[keep][None])),
+        (value_cloning_loss, (targets, values), (targets[keep][None], values[keep][None])),
+    ]
+    for loss, full, kept in cases:
+        torch.testing.assert_close(loss(*full, mask=mask), loss(*kept), msg=loss.__name__)
+        assert loss(*full, mask=mask) != loss(*full), loss.__name__
 
 
 def test_shapes_are_checked():
