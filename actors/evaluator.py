@@ -11,7 +11,7 @@ import ray
 import torch
 
 from actors.envs import make_env
-from learner.agent import Agent
+from learner.agents import make_agent
 from learner.config import Config
 
 EVAL_SEED_OFFSET = 10**6  # eval seeds never collide with the training workers' seeds
@@ -27,7 +27,7 @@ class Evaluator:
         self.envs = {task: [make_env(task, obs_mode, time_limit, action_dim=action_dim)
                             for _ in range(episodes)] for task in self.tasks}
         shape, dtype = self.envs[self.tasks[0]][0].obs_space
-        self.policy = Agent(shape, dtype, action_dim, Config(config)).policy().eval()
+        self.policy = make_agent(shape, dtype, action_dim, Config(config)).policy().eval()
 
     def evaluate(self, state: dict[str, torch.Tensor] | None) -> list[dict]:
         """One record per task: {task, task_index, episodes, success, return}. `state` is the
@@ -48,9 +48,9 @@ class Evaluator:
         done, success, returns = np.zeros((3, len(envs)))
         state = self.policy.initial(len(envs))
         while not done.all():
-            obs = torch.as_tensor(np.stack([s["obs"] for s in steps]))
-            is_first = torch.as_tensor(np.array([s["is_first"] for s in steps]))
-            state, action = self.policy(state, obs, is_first, evaluate=True)
+            batch = {key: torch.as_tensor(np.stack([s[key] for s in steps]))
+                     for key in ("obs", "is_first", "reward")}
+            state, action, _ = self.policy.act(state, batch, evaluate=True)
             for i, env in enumerate(envs):
                 if done[i]:
                     continue  # its last step is fed again; the action is ignored

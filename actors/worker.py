@@ -2,8 +2,12 @@
 each finished episode into the replay server. Plain class; `ray.remote(EnvWorker)` makes it a
 Ray actor (`actors.worker.RemoteEnvWorker`).
 
-Until the first weights arrive it acts uniformly at random (Dreamer's prefill). Weights are
-taken between steps, never mid-batch, and only if newer than the ones held.
+Until the first weights arrive a Dreamer policy acts uniformly at random (its prefill); an
+IMPALA policy acts with its own initial weights. Weights are taken between steps, never
+mid-batch, and only if newer than the ones held. For IMPALA and CLEAR each step also holds
+what the policy computed (behaviour logits and value), and the steps go as unrolls to the
+queue table (actors/unrolls.py); whole episodes go to the default table for every algorithm
+but IMPALA, which keeps none.
 """
 
 import os
@@ -14,8 +18,9 @@ import ray
 import torch
 
 from actors.envs import make_env
-from learner.agent import Agent
-from learner.config import Config
+from actors.unrolls import Unrolls
+from learner.agents import make_agent
+from learner.config import IMPALA_ALGOS, QUEUE_TABLE, Config
 from replay_server.client import ReplayClient
 
 
@@ -33,7 +38,10 @@ class EnvWorker:
         self.envs = [self._make_env(task, i) for i in range(num_envs)]
         self.action_dim = self.envs[0].num_actions
         shape, dtype = self.envs[0].obs_space
-        self.policy = Agent(shape, dtype, self.action_dim, Config(config)).policy().eval()
+        config = Config(config)
+        self.policy = make_agent(shape, dtype, self.action_dim, config).policy().eval()
+        self.unrolls = Unrolls(num_envs, config.batch_length) if config.algo in IMPALA_ALGOS else None
+        self.keep_episodes = config.algo != "impala"
         self.version = 0
         self.score_episodes = score_episodes
         self.steps = [env.reset(seed=seed * 1000 + i) for i, env in enumerate(self.envs)]
@@ -73,11 +81,13 @@ class EnvWorker:
         finished: dict[str, list] = {}
         env_steps = 0
         for _ in range(steps):
-            actions = self._act()
+            actions, extras = self._act()
             for i, env in enumerate(self.envs):
-                step = self.steps[i]
+                step = {**self.steps[i], **{k: v[i] for k, v in extras.items()}}
                 for key, value in step.items():
                     self.episodes[i][key].append(value)
+                if self.unrolls is not None and (done := self.unrolls.add(i, step)):
+                    self.replay.insert(done, metadata={"task": self.env_tasks[i]}, table=QUEUE_TABLE)
                 if step["is_last"]:
                     env_steps += len(self.episodes[i]["is_first"]) - 1
                     counts = finished.setdefault(self.env_tasks[i], [0, 0.0, 0])
@@ -90,13 +100,14 @@ class EnvWorker:
                 "finished": finished, "version": self.version, "task": self.task,
                 "pid": os.getpid()}
 
-    def _act(self) -> np.ndarray:
-        if self.version == 0:
-            return self.rng.integers(0, self.action_dim, len(self.envs))
-        obs = torch.as_tensor(np.stack([s["obs"] for s in self.steps]))
-        is_first = torch.as_tensor(np.array([s["is_first"] for s in self.steps]))
-        self.state, action = self.policy(self.state, obs, is_first)
-        return action.argmax(-1).numpy()
+    def _act(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Each env's action index, and per env what the policy recorded of the step."""
+        if self.version == 0 and self.policy.prefill_at_random:
+            return self.rng.integers(0, self.action_dim, len(self.envs)), {}
+        steps = {key: torch.as_tensor(np.stack([s[key] for s in self.steps]))
+                 for key in ("obs", "is_first", "reward")}
+        self.state, action, extras = self.policy.act(self.state, steps)
+        return action.argmax(-1).numpy(), extras
 
     def _finish(self, i: int) -> float:
         """Inserts env i's episode, starts the next one (on the current task)."""
@@ -105,7 +116,8 @@ class EnvWorker:
         if self.score_episodes and self.version > 0:
             score = self.policy.score(*(torch.as_tensor(episode[k])
                                         for k in ("obs", "action", "is_first")))
-        self.replay.insert([episode], metadata={"task": self.env_tasks[i]}, scores=[score])
+        if self.keep_episodes:
+            self.replay.insert([episode], metadata={"task": self.env_tasks[i]}, scores=[score])
         self.episodes[i] = defaultdict(list)
         if self.env_tasks[i] != self.task:
             self._switch(i)

@@ -38,7 +38,7 @@ from actors.evaluator import RemoteEvaluator
 from actors.schedule import TaskSchedule, from_config
 from actors.worker import RemoteEnvWorker
 from cdreamer.records import RunLog, read_records
-from learner.config import Config, from_snapshot
+from learner.config import IMPALA_ALGOS, QUEUE_TABLE, Config, env_step_table, from_snapshot
 from learner.remote import RemoteLearner
 from replay_server.admission import ADMISSIONS
 from replay_server.cli import TOKEN_ENV
@@ -60,6 +60,11 @@ def method_label(config: Config) -> str:
     replay admission and sampling."""
     if config.method:
         return config.method
+    if config.algo == "impala":  # it keeps no episodes: no replay rule to name
+        return "impala"
+    if config.algo == "clear":  # CLEAR's own rule is reservoir, uniform
+        parts = ["clear"] + ([config.replay.admission] if config.replay.admission != "reservoir" else [])
+        return "/".join(parts + ([config.replay.sampling] if config.replay.sampling != "uniform" else []))
     parts = [config.algo + ("+p2e" if config.plan2explore.enabled else ""), config.replay.admission]
     return "/".join(parts + ([config.replay.sampling] if config.replay.sampling != "uniform" else []))
 
@@ -177,6 +182,9 @@ class Run:
                      "--sampling", cfg.sampling, "--seed", str(self.config.seed),
                      *(["--host", "0.0.0.0"] if cluster else []),
                      *([] if cfg.fsync else ["--no-fsync"])]
+            if self.config.algo in IMPALA_ALGOS:  # the fresh unrolls, each learned from once
+                flags += ["--table", f"{QUEUE_TABLE}:capacity_steps={self.config.impala.queue_steps},"
+                                     "sampling=queue"]
             token = {TOKEN_ENV: self.settings["token"]} if self.settings["token"] else {}
             (self.dir / "logs").mkdir(exist_ok=True)
             with open(self.dir / "logs" / "replay_server.log", "a") as err:  # token not in argv
@@ -192,7 +200,7 @@ class Run:
         return address
 
     def _env_steps(self) -> int:
-        info = self.replay.info()
+        info = self.replay.info(table=env_step_table(self.config))
         return info["steps_received"] - info["episodes_received"]
 
     def stop(self, event: str = "stopped") -> None:

@@ -10,7 +10,7 @@ from torch import nn
 
 from learner.behavior import ActorCritic, Plan2Explore, choose
 from learner.maths import disagreement, unimix
-from learner.nets import initialise
+from learner.nets import copy_weights, initialise
 from learner.world_model import WorldModel
 
 
@@ -22,6 +22,8 @@ class Policy(nn.Module):
     (`plan2explore.separate_policies`), as DreamerV2's policy() in train and eval mode. With
     Plan2Explore it also carries the ensemble, so an actor can score each finished episode
     once for uncertainty sampling (`score`)."""
+
+    prefill_at_random = True  # until the first weights arrive, workers act uniformly (prefill)
 
     def __init__(self, world_model: WorldModel, actor_critic: ActorCritic,
                  ensemble: Plan2Explore | None = None, task_actor_critic: ActorCritic | None = None):
@@ -50,11 +52,15 @@ class Policy(nn.Module):
         action = choose(unimix(actor(self.rssm.feat(post)), self.mix), sample=not evaluate)
         return (post, action), action
 
+    def act(self, state, steps: dict[str, torch.Tensor], evaluate: bool = False):
+        """The workers' and evaluator's call: steps {obs [N, ...], is_first [N], reward [N]} ->
+        (state, action, extras); Dreamer records nothing beside the episode ({})."""
+        state, action = self(state, steps["obs"], steps["is_first"], evaluate)
+        return state, action, {}
+
     def load_acting_weights(self, state: dict[str, torch.Tensor]) -> None:
-        """Copies a learner's `acting_weights()` in place (a compiled module keeps its tensors)."""
-        with torch.no_grad():
-            for name, tensor in self.state_dict().items():
-                tensor.copy_(state[name])
+        copy_weights(self, state)
+
     @torch.inference_mode()
     def score(self, obs: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor) -> float:
         """An episode's (obs [T, ...], action [T, A], is_first [T]) ensemble disagreement,
@@ -116,6 +122,10 @@ class Agent(nn.Module):
     def policy(self) -> Policy:
         """Acting weights for both roles: workers collect with it, the evaluator evaluates."""
         return Policy(self.world_model, self.acting_behavior(), self.explore, self.task_behavior)
+
+    def sources(self) -> list[tuple[str, int, int]]:
+        """(table, rows, sequence length) of a batch: sequences of the default table."""
+        return [("", self.config.batch_size, self.config.batch_length)]
 
     def num_parameters(self) -> dict[str, int]:
         parts = {"world_model": self.world_model, "task_behavior": self.task_behavior,

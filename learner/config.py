@@ -11,6 +11,14 @@ from pathlib import Path
 import yaml
 
 PRESETS = Path(__file__).with_name("presets.yaml")
+IMPALA_ALGOS = ("impala", "clear")
+QUEUE_TABLE = "unrolls"  # the replay table of fresh unrolls the IMPALA learner consumes
+
+
+def env_step_table(config) -> str:
+    """The replay table whose steps count the run's env steps: the one every transition
+    reaches (the default table of episodes; for IMPALA and CLEAR the queue of unrolls)."""
+    return QUEUE_TABLE if config.algo in IMPALA_ALGOS else ""
 
 
 class Config(Mapping):
@@ -141,6 +149,7 @@ POSITIVE = (
     *(f"model.{k}" for k in ("deter", "stoch", "classes", "hidden", "units", "layers",
                               "cnn_depth", "embed", "grid_embed", "grid_values")),
     "plan2explore.layers", "plan2explore.units",
+    *(f"impala.{k}" for k in ("lr", "rms_alpha", "rms_eps", "clip", "queue_steps")),
 )
 HEAD_OUTPUTS = ("mse", "symlog_twohot")
 
@@ -153,7 +162,7 @@ def _get(config: Config, key: str):
 
 def validate(config: Config) -> Config:
     checks = {
-        "algo": config.algo in ("dreamerv2", "dreamerv3"),
+        "algo": config.algo in ("dreamerv2", "dreamerv3", *IMPALA_ALGOS),
         "precision": config.precision in ("float32", "bf16"),
         "seed": config.seed >= 0,
         "device": re.fullmatch(r"cpu|cuda(:\d+)?", config.device) is not None,
@@ -180,11 +189,17 @@ def validate(config: Config) -> Config:
         "run.actor_cpus": config.run.actor_cpus >= 0,
         "run.learner_gpus": config.run.learner_gpus >= 0,
         "replay.prefill": config.replay.prefill >= 0,
+        "impala.replay_fraction": 0 <= config.impala.replay_fraction < 1,
+        "impala.discount": 0 < config.impala.discount <= 1,
+        **{f"impala.{k}": config.impala[k] >= 0 for k in (
+            "entropy", "baseline_cost", "policy_cloning", "value_cloning")},
         **{key: _get(config, key) > 0 for key in POSITIVE},
     }
     for key, ok in checks.items():
         if not ok:
             raise ValueError(f"{key}: invalid value {_get(config, key)!r}")
+    if config.algo in IMPALA_ALGOS:
+        _check_impala(config)
     # Workers stop max_lead env steps past what the updates account for, and the learner's
     # next update needs batch_size x batch_length / train_ratio more: below that both wait.
     per_update = config.batch_size * config.batch_length / config.train_ratio
@@ -193,3 +208,27 @@ def validate(config: Config) -> Config:
                          "steps one update needs (batch_size x batch_length / train_ratio); "
                          "the workers would wait for the learner and the learner for them")
     return config
+
+
+def _check_impala(config: Config) -> None:
+    cfg, run = config.impala, config.run
+    fresh = config.batch_size * (1 - cfg.replay_fraction)
+    # Each update consumes `fresh` unrolls of batch_length transitions: that is its ratio.
+    ratio = config.batch_size / fresh
+    if abs(config.train_ratio - ratio) > 1e-9:
+        raise ValueError(f"train_ratio: {config.algo} replays batch_size / fresh unrolls = "
+                         f"{ratio:g} steps per env step (impala.replay_fraction "
+                         f"{cfg.replay_fraction:g}), got {config.train_ratio:g}")
+    if fresh != int(fresh) or (config.algo == "clear") != (cfg.replay_fraction > 0):
+        raise ValueError(f"impala.replay_fraction: {cfg.replay_fraction:g} must split batch_size "
+                         f"{config.batch_size} into whole unrolls, and be > 0 exactly for clear")
+    for key in ("l2.enabled", "plan2explore.enabled"):
+        if _get(config, key):
+            raise ValueError(f"{key}: the Dreamer learner's; {config.algo} has none")
+    # Unconsumed unrolls: at most the workers' lead, one chunk per env and the open unrolls.
+    held = run.max_lead + run.actors * run.envs_per_actor * (run.chunk_steps + config.batch_length + 1)
+    if cfg.queue_steps < held:
+        raise ValueError(f"impala.queue_steps: {cfg.queue_steps} cannot hold the {held} steps the "
+                         "workers may put in the queue ahead of the learner (run.max_lead + "
+                         "actors x envs_per_actor x (chunk_steps + batch_length + 1)); "
+                         "the queue would drop unrolls")

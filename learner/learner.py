@@ -10,20 +10,21 @@ machine speed; the first `replay.prefill` steps (random acting) earn no updates.
 monotonically increasing version; checkpoints hold model, optimisers, counters and RNGs.
 """
 
+import contextlib
 import json
 import logging
 import os
 import time
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import grpc
 import numpy as np
 import torch
 
-from learner.agent import Agent
-from learner.config import Config
+from learner.agents import make_agent
+from learner.config import IMPALA_ALGOS, Config, env_step_table
 from replay_server.client import ReplayClient
 
 log = logging.getLogger("learner")
@@ -44,9 +45,10 @@ class FilePublisher:
         os.replace(tmp, self.path)
 
 
-def batch_spec(signature: dict) -> tuple[tuple[int, ...], str, int]:
+def batch_spec(signature: dict, algo: str = "dreamerv2") -> tuple[tuple[int, ...], str, int]:
     """(obs shape, obs dtype, action dim) from a replay server's signature, checked."""
-    needed = ("obs", "action", "reward", "is_first", "is_terminal")
+    needed = ("obs", "action", "reward", "is_first", "is_terminal",
+              *(("behaviour_logits", "behaviour_value") if algo in IMPALA_ALGOS else ()))
     missing = [k for k in needed if k not in signature]
     if missing:
         raise ValueError(f"replay signature: missing fields {missing}; the learner needs {list(needed)}")
@@ -73,8 +75,8 @@ class Learner:
             signature = self._wait_for_signature(connect_timeout)
         except (TimeoutError, grpc.RpcError) as e:
             raise ConnectionError(f"replay server at {replay_address} unreachable: {e}") from None
-        obs_shape, obs_dtype, action_dim = batch_spec(signature)
-        self.agent = Agent(obs_shape, obs_dtype, action_dim, config).to(self.device)
+        obs_shape, obs_dtype, action_dim = batch_spec(signature, config.algo)
+        self.agent = make_agent(obs_shape, obs_dtype, action_dim, config).to(self.device)
         if config.compile:
             for module in (self.agent.world_model.encoder, self.agent.world_model.decoder):
                 module.compile()  # in place: state_dict keys and loaded weights stay the module's
@@ -94,7 +96,7 @@ class Learner:
 
     def _wait_for_signature(self, timeout: float) -> dict:
         end = time.monotonic() + timeout
-        while not (signature := self.replay.info()["signature"]):
+        while not (signature := self.replay.info(table=env_step_table(self.config))["signature"]):
             if time.monotonic() > end:
                 raise TimeoutError("no episodes (and so no signature) arrived in time")
             time.sleep(0.2)
@@ -108,8 +110,7 @@ class Learner:
         logged window's metrics."""
         cfg = self.config
         steps_per_batch = cfg.batch_size * cfg.batch_length
-        with self.replay.sample(cfg.batch_size, cfg.batch_length,
-                                prefetch=cfg.learner.prefetch) as batches:
+        with self._batches() as batches:
             while not should_stop() and (max_updates is None or self.counters["updates"] < max_updates):
                 t0 = time.monotonic()
                 env_steps = self._wait_for_ratio(steps_per_batch, should_stop)
@@ -128,13 +129,29 @@ class Learner:
         self.task_boundary(phase)
         logged = len(self.records)
         if updates > 0:
-            cfg = self.config
-            with self.replay.sample(cfg.batch_size, cfg.batch_length, num_batches=updates,
-                                    prefetch=cfg.learner.prefetch) as batches:
+            with self._batches(updates) as batches:
                 for batch in batches:
                     self._update(self._to_device(batch), env_steps)
         new, self.records = self.records[logged:], []
         return new
+
+    @contextlib.contextmanager
+    def _batches(self, num_batches: int = 0) -> Iterator[Iterator[dict[str, np.ndarray]]]:
+        """Batches as the agent's `sources()` ask (num_batches of them; 0: no end): one table's
+        batch as the server sends it, or the parts of several stacked along B with `source`
+        [B], each row's part."""
+        sources = self.agent.sources()
+        with contextlib.ExitStack() as stack:
+            streams = [stack.enter_context(self.replay.sample(
+                rows, length, num_batches=num_batches, prefetch=self.config.learner.prefetch,
+                table=table)) for table, rows, length in sources]
+            if len(streams) == 1:
+                yield streams[0]
+                return
+            sizes = [rows for _, rows, _ in sources]
+            source = np.repeat(np.arange(len(sources)), sizes)
+            yield ({**{k: np.concatenate([p[k] for p in parts]) for k in parts[0]}, "source": source}
+                   for parts in zip(*streams))
 
     def _update(self, batch: dict[str, torch.Tensor], env_steps: int) -> None:
         """One update, then whatever falls due after it: publishing, a checkpoint, a log."""
@@ -154,7 +171,8 @@ class Learner:
         if updates % lcfg.log_every == 0:
             elapsed = time.monotonic() - self._window_start
             last = {k: float(np.mean(v)) for k, v in self._window.items()}
-            last.update(updates_per_s=len(self._window["world_model_loss"]) / elapsed,
+            window_updates = len(next(iter(self._window.values())))  # one entry per update
+            last.update(updates_per_s=window_updates / elapsed,
                         replay_wait_fraction=self._waited / elapsed,
                         train_ratio=self.counters["replayed_steps"] / max(env_steps, 1))
             self._log(last)
@@ -171,7 +189,7 @@ class Learner:
         while self._env_steps < needed:  # ask the server only once the known count is used up
             if should_stop():
                 return None
-            info = self.replay.info()
+            info = self.replay.info(table=env_step_table(cfg))
             self._env_steps = info["steps_received"] - info["episodes_received"]
             if self._env_steps < needed:
                 time.sleep(0.05)

@@ -61,6 +61,14 @@ def initialise(module: nn.Module, scheme: str) -> None:
                 layer.bias.zero_()
 
 
+def copy_weights(module: nn.Module, state: dict[str, torch.Tensor]) -> None:
+    """Copies a learner's acting weights into `module` in place (a compiled module keeps its
+    tensors)."""
+    with torch.no_grad():
+        for name, tensor in module.state_dict().items():
+            tensor.copy_(state[name])
+
+
 def dense(inp: int, out: int, norm: bool, act: str) -> nn.Sequential:
     return nn.Sequential(nn.Linear(inp, out, bias=not norm),
                          *([nn.LayerNorm(out)] if norm else []), ACTIVATIONS[act]())
@@ -151,6 +159,26 @@ class ImageDecoder(nn.Module):
         return (self(feat) - target).pow(2).flatten(-3).sum(-1)
 
 
+class NatureEncoder(nn.Module):
+    """The Nature DQN torso IMPALA's and CORA's MiniHack agents use: convolutions 32 8x8/4,
+    64 4x4/2, 64 3x3/1, then a 512-unit layer; [*, H, W, C] uint8 -> [*, 512]."""
+
+    def __init__(self, shape: tuple[int, ...]):
+        super().__init__()
+        h, w, c = shape
+        self.convs = nn.Sequential(nn.Conv2d(c, 32, 8, 4), nn.ReLU(), nn.Conv2d(32, 64, 4, 2),
+                                   nn.ReLU(), nn.Conv2d(64, 64, 3, 1), nn.ReLU(), nn.Flatten())
+        with torch.no_grad():
+            flat = self.convs(torch.zeros(1, c, h, w)).shape[1]
+        self.out = nn.Sequential(nn.Linear(flat, 512), nn.ReLU())
+        self.out_dim = 512
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        lead = obs.shape[:-3]
+        x = obs.reshape(-1, *obs.shape[-3:]).permute(0, 3, 1, 2).float() / 255.0
+        return self.out(self.convs(x)).reshape(*lead, -1)
+
+
 class GridEncoder(nn.Module):
     """Categorical grids: each cell value gets an embedding (per channel), then an MLP."""
 
@@ -222,16 +250,24 @@ class VectorDecoder(nn.Module):
         return (self(feat) - symlog(obs.float())).pow(2).sum(-1)
 
 
-def make_encoder_decoder(shape, dtype, feat_dim, model) -> tuple[nn.Module, nn.Module]:
-    """The encoder and decoder for observations of this shape and dtype."""
+def make_encoder(shape, dtype, model) -> nn.Module:
+    """The encoder for observations of this shape and dtype ([*, ...obs] -> [*, out_dim])."""
     kind = obs_kind(tuple(shape), dtype)
     if kind == "image":
-        return (ImageEncoder(shape, model.cnn_depth, model.norm, model.act),
-                ImageDecoder(feat_dim, shape, model.cnn_depth, model.norm, model.act))
+        return ImageEncoder(shape, model.cnn_depth, model.norm, model.act)
     if kind == "grid":
-        return (GridEncoder(shape, model.grid_values, model.grid_embed, model.units, model.embed,
-                            model.norm, model.act),
-                GridDecoder(feat_dim, shape, model.grid_values, model.units, model.layers,
-                            model.norm, model.act))
-    return (VectorEncoder(shape[0], model.units, model.embed, model.norm, model.act),
-            VectorDecoder(feat_dim, shape[0], model.units, model.layers, model.norm, model.act))
+        return GridEncoder(shape, model.grid_values, model.grid_embed, model.units, model.embed,
+                           model.norm, model.act)
+    return VectorEncoder(shape[0], model.units, model.embed, model.norm, model.act)
+
+
+def make_encoder_decoder(shape, dtype, feat_dim, model) -> tuple[nn.Module, nn.Module]:
+    """The encoder and decoder for observations of this shape and dtype."""
+    encoder, kind = make_encoder(shape, dtype, model), obs_kind(tuple(shape), dtype)
+    if kind == "image":
+        return encoder, ImageDecoder(feat_dim, shape, model.cnn_depth, model.norm, model.act)
+    if kind == "grid":
+        return encoder, GridDecoder(feat_dim, shape, model.grid_values, model.units, model.layers,
+                                    model.norm, model.act)
+    return encoder, VectorDecoder(feat_dim, shape[0], model.units, model.layers, model.norm,
+                                  model.act)

@@ -8,8 +8,9 @@ defaults:
   device: cpu              # cpu | cuda | cuda:N
   precision: float32       # float32 | bf16 (autocast on the device, CPU too)
   compile: false           # torch.compile the encoder and decoder (CUDA)
-  algo: dreamerv2          # dreamerv2 | dreamerv3: the run label's name for the loss settings below;
-                           # the presets of these names set it with them (alone it changes no loss)
+  algo: dreamerv2          # dreamerv2 | dreamerv3: the Dreamer learner, the run label's name for its loss
+                           # settings below (the presets of these names set them; alone it changes no loss);
+                           # impala | clear: the IMPALA learner (learner/impala.py), section `impala`
   batch_size: 16
   batch_length: 50
   train_ratio: 80.0        # replayed steps per inserted env step (paper: 16 x 50 per 10 steps)
@@ -72,6 +73,19 @@ defaults:
     intrinsic: 0.9         # reward = intrinsic * r_i + extrinsic * r_e
     extrinsic: 0.9
     separate_policies: false  # true: a second actor-critic on the extrinsic reward for evaluation
+  impala:                  # algo impala | clear: V-trace on unrolls of batch_length transitions (CORA's monobeast)
+    replay_fraction: 0.0   # share of each batch replayed from the persistent table (CLEAR: 0.5)
+    lr: 4.8e-4             # RMSprop, constant (monobeast decays it per task, which would tell it the boundaries)
+    rms_alpha: 0.99
+    rms_eps: 0.01
+    clip: 40.0             # gradient norm
+    entropy: 6.0e-4        # cost of the negative entropy
+    baseline_cost: 0.5
+    discount: 0.99
+    reward_clip: true      # rewards clamped to [-1, 1], in the targets and as the network's input
+    policy_cloning: 0.01   # CLEAR: KL(behaviour || current) on replayed steps
+    value_cloning: 0.005   # CLEAR: squared distance to the stored value on replayed steps
+    queue_steps: 100000    # capacity of the queue of fresh unrolls (checked to hold what the workers may lead by)
   l2:
     enabled: false         # task-aware baseline: lambda * ||theta - theta_prev_task||^2
     lam: 1.0
@@ -128,6 +142,23 @@ dreamerv3:
     slow_critic_every: 1
     slow_critic_mix: 0.02
     return_norm: true
+
+# The paper's baselines on the same workers and replay server (learner/impala.py): IMPALA learns
+# each fresh unroll once from a queue; CLEAR replays as many from a reservoir of episodes.
+# train_ratio is what that makes of it (replayed steps per env step), prefill none.
+impala:
+  algo: impala
+  batch_size: 8
+  batch_length: 20
+  train_ratio: 1.0
+  replay: {prefill: 0}
+clear:
+  presets: [impala]
+  algo: clear
+  batch_size: 16           # 8 fresh + 8 replayed unrolls (CORA's batch_replay_ratio 1)
+  train_ratio: 2.0
+  impala: {replay_fraction: 0.5}
+  replay: {admission: reservoir}
 
 # Sizes. XS/S/M have DreamerV3's GRU, dense and CNN widths (all 32 x 32 latents).
 tiny:
