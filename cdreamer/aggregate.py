@@ -35,9 +35,10 @@ def summarize(values, reps: int = 1000, seed: int = 0, confidence: float = 0.95)
     ci = [float(interval["m"][0, 0]), float(interval["m"][1, 0])]
     return {"n": int(x.size), "mean": float(x.mean()),
             "std": float(x.std(ddof=1)) if x.size > 1 else 0.0, "iqm": float(point["m"][0]),
-            "ci": ci, "ci_is_range": bool(np.allclose(ci, [x.min(), x.max()]))}
+            "ci": ci, "ci_is_range": bool(x.size <= RANGE_UP_TO)}
 
 
+RANGE_UP_TO = 4  # runs: up to here the 95 % bootstrap interval is the lowest and highest run
 EXACT_UP_TO = 100_000  # splits; more are sampled
 
 

@@ -15,7 +15,9 @@ Record kinds and their keys:
     actors  {kind, env_step, version, task, pid}            each worker's latest, at each eval
     train   {kind, env_step, time, updates, ...learner metrics}  (time: Unix seconds)
     phase   {kind, env_step, task, phase}                   a task boundary was crossed
-    status  {kind, env_step, event, ...}                    started / resumed / stopped / finished
+    status  {kind, env_step, event, ...}                    started / resumed (with `code`, the
+                                                           commit: `git describe --dirty`) /
+                                                           stopped / finished / failed / ...
 """
 
 import gzip
@@ -63,11 +65,18 @@ class RunLog:
         self._tb = SummaryWriter(str(Path(run_dir) / "tb"))
 
     def write(self, record: dict) -> None:
-        expected = RECORD_KEYS.get(record["kind"])
-        assert expected is None or set(record) == expected, (record["kind"], sorted(record))
-        self._file.write(json.dumps(record) + "\n")
+        self.write_all([record])
+
+    def write_all(self, records: list[dict]) -> None:
+        """The records in one write, so a killed run leaves all of them or none (but a torn
+        last line, which reading skips)."""
+        for record in records:
+            expected = RECORD_KEYS.get(record["kind"])
+            assert expected is None or set(record) == expected, (record["kind"], sorted(record))
+        self._file.write("".join(json.dumps(record) + "\n" for record in records))
         self._file.flush()
-        self._scalars(record)
+        for record in records:
+            self._scalars(record)
 
     def _scalars(self, record: dict) -> None:
         kind, step = record["kind"], record.get("env_step", 0)

@@ -14,12 +14,16 @@ import json
 import math
 import sys
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
+
+import yaml
 
 from cdreamer import plots
 from cdreamer.aggregate import permutation_test, summarize
 from cdreamer.metrics import DENOMINATORS, PERFORMANCE, IncompleteRun, RunCurves, curves_from_records, run_metrics
 from cdreamer.records import log_path, read_records
+from learner.config import config_changes
 
 SUMMARY_METRICS = ["average_performance", "forgetting", "forward_transfer_paper",
                    "forward_transfer_continual_world"]
@@ -39,6 +43,18 @@ def load_runs(run_dirs: list[Path], performance: str) -> tuple[list[tuple[Path, 
     return loaded, skipped
 
 
+def run_settings(run_dir: Path) -> dict | None:
+    """The run's config.yaml without its seed (what its method's runs must share), or None
+    where it has none (logs archived before config.yaml was)."""
+    path = Path(run_dir) / "config.yaml"
+    if not path.exists():
+        return None
+    config = yaml.safe_load(path.read_text())
+    if not isinstance(config, dict):
+        raise ValueError(f"{path}: not a mapping of settings")
+    return {k: v for k, v in config.items() if k != "seed"}
+
+
 def build(run_dirs: list[Path], ref_dirs: list[Path] = (), performance: str = "success",
           reps: int = 1000, seed: int = 0) -> tuple[dict, dict[str, list[RunCurves]]]:
     """(metrics.json content, runs grouped by method) of the given run dirs."""
@@ -55,12 +71,23 @@ def build(run_dirs: list[Path], ref_dirs: list[Path] = (), performance: str = "s
                                 f"at the final step {ref.final_step}"})
             continue
         refs[ref.tasks[0]].append(ref)
-    groups, per_run = defaultdict(list), defaultdict(list)
+    groups, per_run, configs = defaultdict(list), defaultdict(list), {}
     for run_dir, run in runs:
         if (same := groups.get(run.method)) and run.tasks != same[0].tasks:
             skipped.append({"run_dir": str(run_dir), "reason": f"tasks {run.tasks} differ from "
                             f"those of the first {run.method} run; one method, one sequence"})
             continue
+        try:
+            config = run_settings(run_dir)
+        except (OSError, yaml.YAMLError, ValueError) as e:
+            skipped.append({"run_dir": str(run_dir), "reason": f"config.yaml: {e}"})
+            continue
+        if config is not None:
+            first_dir, first = configs.setdefault(run.method, (run_dir, config))
+            if changes := config_changes(first, config):
+                skipped.append({"run_dir": str(run_dir), "reason": f"its config.yaml differs from "
+                                f"{first_dir}'s ({'; '.join(changes[:3])}): one method, one config"})
+                continue
         try:
             metrics = run_metrics(run, refs if refs else None)
         except IncompleteRun as e:
@@ -240,23 +267,41 @@ def to_html(doc: list[tuple]) -> str:
     return f"<!doctype html><html><head><meta charset='utf-8'><title>Continual-RL report</title><style>{style}</style></head><body>{''.join(parts)}</body></html>\n"
 
 
+def image_plan(report: dict, groups: dict[str, list[RunCurves]], out: Path
+               ) -> dict[str, list[tuple[Path, Callable[[Path], Path]]]]:
+    """Per method ("" for all of them) the images the report shows: (path, function drawing
+    it at that path)."""
+    ylabel = "success" if report["performance"] == "success" else "return"
+    plan = defaultdict(list)
+    for i, (method, runs) in enumerate(groups.items()):
+        plan[method].append((out / f"curves_{i}.png",
+                             lambda path, runs=runs: plots.task_curves(runs, path, ylabel)))
+        if any(run.replay for run in runs):
+            plan[method].append((out / f"replay_{i}.png",
+                                 lambda path, runs=runs: plots.replay_composition(runs, path)))
+    if groups:
+        summaries = {m: v["summary"] for m, v in report["methods"].items()}
+        plan[""] += [(out / "average.png", lambda path: plots.average_curves(groups, path, ylabel)),
+                     (out / "seeds.png", lambda path: plots.seed_curves(groups, path, ylabel)),
+                     (out / "metrics.png", lambda path: plots.metric_bars(summaries, path))]
+    return dict(plan)
+
+
+def texts(report: dict, plan: dict) -> dict[str, str]:
+    """report.md, report.html and metrics.json as written beside the images of `plan`."""
+    doc = blocks(report, {method: [path for path, _ in images] for method, images in plan.items()})
+    return {"report.md": to_markdown(doc), "report.html": to_html(doc),
+            "metrics.json": json.dumps(_finite(report), indent=2) + "\n"}
+
+
 def write(report: dict, groups: dict[str, list[RunCurves]], out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    ylabel = "success" if report["performance"] == "success" else "return"
-    images = defaultdict(list)
-    for i, (method, runs) in enumerate(groups.items()):
-        images[method].append(plots.task_curves(runs, out / f"curves_{i}.png", ylabel))
-        if any(run.replay for run in runs):
-            images[method].append(plots.replay_composition(runs, out / f"replay_{i}.png"))
-    if groups:
-        images[""].append(plots.average_curves(groups, out / "average.png", ylabel))
-        images[""].append(plots.seed_curves(groups, out / "seeds.png", ylabel))
-        images[""].append(plots.metric_bars(
-            {m: v["summary"] for m, v in report["methods"].items()}, out / "metrics.png"))
-    doc = blocks(report, images)
-    (out / "report.md").write_text(to_markdown(doc))
-    (out / "report.html").write_text(to_html(doc))
-    (out / "metrics.json").write_text(json.dumps(_finite(report), indent=2) + "\n")
+    plan = image_plan(report, groups, out)
+    for images in plan.values():
+        for path, draw in images:
+            draw(path)
+    for name, text in texts(report, plan).items():
+        (out / name).write_text(text)
 
 
 def _finite(value):

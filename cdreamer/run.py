@@ -49,6 +49,7 @@ from replay_server.sampling import SAMPLINGS
 log = logging.getLogger("cdreamer")
 POLL_S = 0.1  # the loop's longest wait for a worker, the evaluator or the learner
 LEARNER_POLL_S = 0.5
+RECOVERY_S = 300.0  # a dead worker that has not finished a call this long after is broken
 
 
 class RunError(RuntimeError):
@@ -158,20 +159,21 @@ class Run:
             cfg.eval.episodes, cfg.seed)
         # The phase is announced again at every start: a kill may have cut a boundary short.
         self.learner_done = None if run.lockstep else self.learner.run.remote(phase=self.phase)
-        evals = [r["env_step"] for r in read_records(self.log.path) if r["kind"] == "eval"]
+        evals = complete_points(read_records(self.log.path), len(set(self.schedule.tasks)))
         self.next_eval = max(evals) + cfg.eval.every if evals else 0
         self.version, self.weights, self.weights_updates, self.pending_eval = 0, None, 0, None
         self.done = bool(evals) and max(evals) >= self.schedule.total_steps
         self.runs = {} if run.lockstep else {
             w.run.remote(run.chunk_steps): i for i, w in enumerate(self.workers)}
-        if run.lockstep and self.env_steps:  # resumed: its learner's weights and update count
-            self._take_status(self._learner_call(self.learner.status.remote()))
         self.poll, self.next_poll = None, 0.0  # the learner's status, asked every LEARNER_POLL_S
         self.status, self.latest_success, self.worker_state = {}, {}, [{} for _ in self.workers]
+        if run.lockstep and self.env_steps:  # resumed: its learner's weights and update count
+            self._take_status(self._learner_call(self.learner.status.remote()))
         self.collected: dict[str, list] = {}  # task -> [episodes, return sum, successes] since the last eval
-        self.restarting: set[int] = set()
+        self.died_at: list[float | None] = [None for _ in self.workers]  # since the last finished call
         self.log.write({"kind": "status", "env_step": self.env_steps,
-                        "event": "resumed" if evals else "started", "replay_address": address,
+                        "event": "resumed" if evals else "started", "code": code_version(),
+                        "replay_address": address,
                         "replay_pid": self.server.pid if self.server else None})
 
     def _start_replay(self, cluster: bool) -> str:
@@ -356,15 +358,17 @@ class Run:
                 results = ray.get(ref)
             except ray.exceptions.RayError as e:
                 raise RunError(f"the evaluator failed: {cause(e)}") from None
-            self.log.write({"kind": "replay", "env_step": point, "steps_by_task": groups})
-            self.log.write({"kind": "actors", "env_step": point, **actors})
+            records = [{"kind": "replay", "env_step": point, "steps_by_task": groups},
+                       {"kind": "actors", "env_step": point, **actors}]
             for task, (episodes, total_return, successes) in self.collected.items():
-                self.log.write({"kind": "collect", "env_step": point, "task": task,
+                records.append({"kind": "collect", "env_step": point, "task": task,
                                 "episodes": episodes, "return": total_return / episodes,
                                 "success": successes / episodes})
+            records += [{"kind": "eval", "env_step": point, **record, **launched}
+                        for record in results]
+            self.log.write_all(records)  # a point is logged whole or not at all
             self.collected = {}
             for record in results:
-                self.log.write({"kind": "eval", "env_step": point, **record, **launched})
                 self.latest_success[record["task"]] = record["success"]
             if point >= total:
                 self.done = True
@@ -408,11 +412,15 @@ class Run:
         try:
             self.worker_state[i] = state = ray.get(ref)
         except ray.exceptions.RayActorError as e:  # Ray restarts it
-            if i not in self.restarting:
-                self.restarting.add(i)
+            # Calls made while Ray restarts it fail too: the first failure starts the clock.
+            if self.died_at[i] is None:
+                self.died_at[i] = time.monotonic()
                 log.warning("worker %d died (%s); Ray restarts it", i, cause(e))
                 self.log.write({"kind": "status", "env_step": self.env_steps,
                                 "event": "worker_died", "worker": i})
+            elif time.monotonic() - self.died_at[i] > RECOVERY_S:
+                raise RunError(f"worker {i} died and has not finished a call in the "
+                               f"{RECOVERY_S:.0f} s since: {cause(e)}") from None
             # Queued before its next run call: the restarted actor starts on the current task
             # with the current weights (both calls are idempotent).
             if self.weights is not None:
@@ -425,8 +433,8 @@ class Run:
             total = self.collected.setdefault(task, [0, 0.0, 0])
             for k, value in enumerate(counts):
                 total[k] += value
-        if i in self.restarting:
-            self.restarting.discard(i)
+        if self.died_at[i] is not None:
+            self.died_at[i] = None
             self.log.write({"kind": "status", "env_step": self.env_steps,
                             "event": "worker_restarted", "worker": i,
                             "pid": self.worker_state[i]["pid"]})
@@ -437,6 +445,27 @@ class Run:
         success = " ".join(f"{s:.2f}" for s in self.latest_success.values())
         return (f"task {task} | updates {self.status.get('updates', 0)} ({rate:.1f}/s) "
                 f"| success [{success}]")
+
+
+def code_version() -> str | None:
+    """The commit this code is (`git describe --always --dirty`: "-dirty" when the tree has
+    changes), or None outside a git checkout; each start and resume records it."""
+    try:
+        done = subprocess.run(["git", "-C", str(Path(__file__).resolve().parent), "describe",
+                               "--always", "--dirty", "--abbrev=12"],
+                              capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return done.stdout.strip() or None if done.returncode == 0 else None
+
+
+def complete_points(records: list[dict], tasks: int) -> list[int]:
+    """The evaluation points with a record for every task (one torn by a crash is redone)."""
+    per_point: dict[int, set] = {}
+    for r in records:
+        if r["kind"] == "eval":
+            per_point.setdefault(r["env_step"], set()).add(r["task"])
+    return [point for point, done in per_point.items() if len(done) == tasks]
 
 
 def run_config(run_dir: Path) -> Config:

@@ -31,7 +31,7 @@ from tqdm import tqdm
 from cdreamer import report
 from cdreamer.records import read_records
 from cdreamer.run import Run, RunError, check, run_config, start_ray, trial_bundles
-from learner.config import PRESETS, Config, from_snapshot, load
+from learner.config import PRESETS, Config, config_changes, from_snapshot, load
 from replay_server.admission import ADMISSIONS
 from replay_server.sampling import SAMPLINGS
 
@@ -96,23 +96,11 @@ def finished(run_dir: Path) -> bool:
     return path.exists() and any(r.get("event") == "finished" for r in read_records(path))
 
 
-def _changes(old: dict, new: dict, where: str = "") -> list[str]:
-    """'key: old -> new' for every dotted key whose value differs (both merged onto the defaults,
-    so they have the same keys)."""
-    out = []
-    for key, value in new.items():
-        if isinstance(value, dict):
-            out += _changes(old[key], value, f"{where}{key}.")
-        elif old[key] != value:
-            out.append(f"{where}{key}: {old[key]!r} -> {value!r}")
-    return out
-
-
 def config_mismatch(run_dir: Path, old: Config, new: Config) -> str | None:
     """Why the run in `run_dir`, made with `old`, must not be skipped or resumed as a trial of
     `new`; None when the two are equal. No key is exempt: a resumed trial runs on `old` whatever
     `new` says, and a skipped one is reported under `new`'s label."""
-    changes = _changes(old.to_dict(), new.to_dict())
+    changes = config_changes(old.to_dict(), new.to_dict())
     if not changes:
         return None
     more = f" and {len(changes) - 5} more" if len(changes) > 5 else ""

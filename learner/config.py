@@ -4,6 +4,7 @@
     config.behavior.horizon  # 10
 """
 
+import math
 import re
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -121,6 +122,20 @@ def _keys(data: Mapping, where: str = "") -> set[str]:
         _keys(value, f"{where}{key}.") if isinstance(value, Mapping) else [f"{where}{key}"])}
 
 
+def config_changes(old: Mapping, new: Mapping, where: str = "") -> list[str]:
+    """'key: old -> new' for every dotted key both hold whose value differs (a key only one
+    holds is a setting of another version, left out)."""
+    out = []
+    for key, value in new.items():
+        if key not in old:
+            continue
+        if isinstance(value, Mapping) and isinstance(old[key], Mapping):
+            out += config_changes(old[key], value, f"{where}{key}.")
+        elif old[key] != value:
+            out.append(f"{where}{key}: {old[key]!r} -> {value!r}")
+    return out
+
+
 def from_snapshot(snapshot: Mapping, overrides: Iterable[str] = (), path: Path = PRESETS) -> Config:
     """A config a run saved (`to_dict()`), checked again. It must hold every key: a snapshot
     without some was made by an older version, whose behaviour for them today's defaults
@@ -141,7 +156,7 @@ def from_snapshot(snapshot: Mapping, overrides: Iterable[str] = (), path: Path =
 
 # Keys that must be > 0; counts and sizes, and the `%` divisors of the update loop.
 POSITIVE = (
-    "batch_size", "train_ratio", "behavior.horizon", "behavior.slow_critic_every",
+    "batch_size", "train_ratio", "behavior.slow_critic_every",
     "learner.publish_every", "learner.checkpoint_every", "learner.log_every",
     "replay.capacity_steps", "eval.every", "eval.episodes", "run.learner_cpus",
     *(f"run.{k}" for k in ("cycles", "time_limit", "actors", "envs_per_actor", "chunk_steps",
@@ -150,8 +165,38 @@ POSITIVE = (
                               "cnn_depth", "embed", "grid_embed", "grid_values")),
     "plan2explore.layers", "plan2explore.units",
     *(f"impala.{k}" for k in ("lr", "rms_alpha", "rms_eps", "clip", "queue_steps")),
+    *(f"world_model.{k}" for k in ("lr", "eps", "clip")),
+    *(f"behavior.{k}" for k in ("actor_lr", "critic_lr", "eps", "clip")),
+    "plan2explore.lr", "learner.prefetch",
 )
-HEAD_OUTPUTS = ("mse", "symlog_twohot")
+NON_NEGATIVE = (
+    *(f"world_model.{k}" for k in ("kl_scale", "kl_free", "kl_dyn", "kl_rep", "reward_scale",
+                                    "cont_scale")),
+    "behavior.entropy", "behavior.slowreg", "plan2explore.intrinsic", "plan2explore.extrinsic",
+    "l2.lam", "replay.prefill", "run.actor_cpus", "run.learner_gpus",
+    *(f"impala.{k}" for k in ("entropy", "baseline_cost", "policy_cloning", "value_cloning")),
+)
+# What the error adds where "invalid value" alone would not say why.
+WHY = {
+    "behavior.horizon": " (at least 1; 2 with behavior.returns=arrival, which pairs R_t+1 "
+                        "with v_t, so 1 would leave the actor no target)",
+    "plan2explore.separate_policies": " (needs plan2explore.enabled=true)",
+}
+# Settings with a fixed set of values, and those values (named in the error).
+CHOICES = {
+    "algo": ("dreamerv2", "dreamerv3", *IMPALA_ALGOS),
+    "precision": ("float32", "bf16"),
+    "model.act": ("elu", "silu"),
+    "model.init": ("glorot_uniform", "trunc_normal", "torch"),
+    "world_model.kl": ("balance", "free_bits"),
+    "world_model.recon": ("gaussian", "mse"),
+    "world_model.reward_head": ("mse", "symlog_twohot"),
+    "world_model.reward_clip": ("tanh", "identity"),
+    "behavior.critic_head": ("mse", "symlog_twohot"),
+    "behavior.critic_target": ("slow", "fast"),
+    "behavior.returns": ("arrival", "next"),
+    "run.obs_mode": ("pixels", "symbolic"),
+}
 
 
 def _get(config: Config, key: str):
@@ -160,44 +205,38 @@ def _get(config: Config, key: str):
     return config
 
 
+def _finite(value) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value)
+
+
 def validate(config: Config) -> Config:
     checks = {
-        "algo": config.algo in ("dreamerv2", "dreamerv3", *IMPALA_ALGOS),
-        "precision": config.precision in ("float32", "bf16"),
         "seed": config.seed >= 0,
         "device": re.fullmatch(r"cpu|cuda(:\d+)?", config.device) is not None,
         "batch_length": config.batch_length > 1,
-        "model.act": config.model.act in ("elu", "silu"),
         "model.unimix": 0 <= config.model.unimix < 1,
-        "model.init": config.model.init in ("glorot_uniform", "trunc_normal", "torch"),
         "model.weight_decay": 0 <= config.model.weight_decay < 1,
-        "world_model.kl": config.world_model.kl in ("balance", "free_bits"),
-        "world_model.recon": config.world_model.recon in ("gaussian", "mse"),
-        "world_model.reward_head": config.world_model.reward_head in HEAD_OUTPUTS,
-        "world_model.reward_clip": config.world_model.reward_clip in ("tanh", "identity"),
-        "behavior.critic_head": config.behavior.critic_head in HEAD_OUTPUTS,
-        "behavior.critic_target": config.behavior.critic_target in ("slow", "fast"),
-        "behavior.slowreg": config.behavior.slowreg >= 0,
-        "behavior.returns": config.behavior.returns in ("arrival", "next"),
+        "world_model.kl_balance": 0 <= config.world_model.kl_balance <= 1,
         "behavior.discount": 0 < config.behavior.discount <= 1,
         "behavior.lam": 0 <= config.behavior.lam <= 1,
         "behavior.slow_critic_mix": 0 < config.behavior.slow_critic_mix <= 1,
+        "behavior.horizon": config.behavior.horizon >= (1 if config.behavior.returns == "next" else 2),
         "plan2explore.ensemble": config.plan2explore.ensemble > 1,
+        "plan2explore.separate_policies": config.plan2explore.enabled
+        or not config.plan2explore.separate_policies,
         "run.tasks": len(config.run.tasks) > 0 and all(isinstance(t, str) for t in config.run.tasks),
         "run.steps_per_task": all(isinstance(s, int) and s > 0 for s in config.run.steps_per_task),
-        "run.obs_mode": config.run.obs_mode in ("pixels", "symbolic"),
-        "run.actor_cpus": config.run.actor_cpus >= 0,
-        "run.learner_gpus": config.run.learner_gpus >= 0,
-        "replay.prefill": config.replay.prefill >= 0,
         "impala.replay_fraction": 0 <= config.impala.replay_fraction < 1,
         "impala.discount": 0 < config.impala.discount <= 1,
-        **{f"impala.{k}": config.impala[k] >= 0 for k in (
-            "entropy", "baseline_cost", "policy_cloning", "value_cloning")},
-        **{key: _get(config, key) > 0 for key in POSITIVE},
+        "impala.rms_alpha": 0 < config.impala.rms_alpha < 1,
+        **{key: _get(config, key) in choices for key, choices in CHOICES.items()},
+        **{key: _finite(_get(config, key)) and _get(config, key) > 0 for key in POSITIVE},
+        **{key: _finite(_get(config, key)) and _get(config, key) >= 0 for key in NON_NEGATIVE},
     }
     for key, ok in checks.items():
         if not ok:
-            raise ValueError(f"{key}: invalid value {_get(config, key)!r}")
+            choices = f"; choose from {list(CHOICES[key])}" if key in CHOICES else WHY.get(key, "")
+            raise ValueError(f"{key}: invalid value {_get(config, key)!r}{choices}")
     if config.algo in IMPALA_ALGOS:
         _check_impala(config)
     # Workers stop max_lead env steps past what the updates account for, and the learner's
@@ -213,15 +252,15 @@ def validate(config: Config) -> Config:
 def _check_impala(config: Config) -> None:
     cfg, run = config.impala, config.run
     fresh = config.batch_size * (1 - cfg.replay_fraction)
+    if abs(fresh - round(fresh)) > 1e-9 or (config.algo == "clear") != (cfg.replay_fraction > 0):
+        raise ValueError(f"impala.replay_fraction: {cfg.replay_fraction:g} must split batch_size "
+                         f"{config.batch_size} into whole unrolls, and be > 0 exactly for clear")
     # Each update consumes `fresh` unrolls of batch_length transitions: that is its ratio.
-    ratio = config.batch_size / fresh
+    ratio = config.batch_size / round(fresh)
     if abs(config.train_ratio - ratio) > 1e-9:
         raise ValueError(f"train_ratio: {config.algo} replays batch_size / fresh unrolls = "
                          f"{ratio:g} steps per env step (impala.replay_fraction "
                          f"{cfg.replay_fraction:g}), got {config.train_ratio:g}")
-    if fresh != int(fresh) or (config.algo == "clear") != (cfg.replay_fraction > 0):
-        raise ValueError(f"impala.replay_fraction: {cfg.replay_fraction:g} must split batch_size "
-                         f"{config.batch_size} into whole unrolls, and be > 0 exactly for clear")
     for key in ("l2.enabled", "plan2explore.enabled"):
         if _get(config, key):
             raise ValueError(f"{key}: the Dreamer learner's; {config.algo} has none")

@@ -87,7 +87,7 @@ class Learner:
         self._phase = 0  # the latest phase announced, from another thread; applied between updates
         self.last_metrics: dict = {}  # the latest logged record
         self.last_window: dict = {}  # its metrics
-        self.records: list[dict] = []  # records logged since `train` last returned them
+        self.records: list[dict] | None = None  # inside `train`: the records logged so far
         self._window, self._window_start, self._waited = defaultdict(list), time.monotonic(), 0.0
         self.checkpoints = self.run_dir / "checkpoints"
         self.checkpoints.mkdir(exist_ok=True)
@@ -127,13 +127,15 @@ class Learner:
         the call starts, with no pacing of its own (the caller counts what `env_steps` earn),
         in task `phase`. Returns the train records logged meanwhile."""
         self.task_boundary(phase)
-        logged = len(self.records)
-        if updates > 0:
-            with self._batches(updates) as batches:
-                for batch in batches:
-                    self._update(self._to_device(batch), env_steps)
-        new, self.records = self.records[logged:], []
-        return new
+        self.records = []
+        try:
+            if updates > 0:
+                with self._batches(updates) as batches:
+                    for batch in batches:
+                        self._update(self._to_device(batch), env_steps)
+            return self.records
+        finally:
+            self.records = None
 
     @contextlib.contextmanager
     def _batches(self, num_batches: int = 0) -> Iterator[Iterator[dict[str, np.ndarray]]]:
@@ -213,7 +215,7 @@ class Learner:
         with open(self.run_dir / "learner_metrics.jsonl", "a") as f:
             f.write(json.dumps(record) + "\n")
         self.last_metrics = record
-        if self.config.run.lockstep:
+        if self.records is not None:
             self.records.append(record)
         log.info("update %d: wm %.3f, imagined return %.3f, %.2f updates/s", record["updates"],
                  metrics.get("world_model_loss", float("nan")),

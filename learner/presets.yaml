@@ -178,9 +178,13 @@ minihack:
   behavior: {actor_lr: 1.0e-4, critic_lr: 1.0e-4}
 
 # Plan2Explore as the paper ran it: decoder-only world-model gradients.
-p2e:
+p2e:  # the authors' MiniHack Plan2Explore runs: decoder-only world-model gradients, one policy
   plan2explore: {enabled: true}
   world_model: {recon_only: true}
+p2e-minigrid:  # their Minigrid runs (--rssm_full_recon --sep_exp_eval_policies)
+  presets: [p2e]
+  world_model: {recon_only: false}
+  plan2explore: {separate_policies: true}
 
 # The paper's task sequences (DreamerV2 settings are the defaults). Add `p2e` for Plan2Explore
 # and `--set replay.admission=reservoir` (etc.) for a replay strategy.

@@ -16,11 +16,17 @@ and single-task/TASK/seedK/metrics.jsonl.gz for forward transfer's references. A
     python scripts/results_tables.py --check [DOC...]  exit 1, printing a diff, where a block
                                                        differs from what its logs give
     python scripts/results_tables.py --archive RUN_DIR... --into docs/results/EXP/runs
+
+Each archived experiment (docs/results/EXP with runs/ and a report.md) also gets its
+`cdreamer report` rewritten from runs/ (report.md, report.html, metrics.json and the plots),
+and `--check` compares its report.md and metrics.json with what the logs give.
 """
 
 import argparse
+import contextlib
 import difflib
 import gzip
+import shutil
 import re
 import sys
 from pathlib import Path
@@ -31,6 +37,8 @@ from cdreamer.records import log_path, read_records
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", ROOT / "docs" / "results" / "README.md"]
+RESULTS = ROOT / "docs" / "results"
+CHECKED = ("report.md", "metrics.json")  # a report's text; its plots are drawn, not compared
 BLOCK = re.compile(r"(?P<start><!-- results: (?P<args>[^\n]*?) -->\n)(?P<body>.*?)"
                    r"(?P<end><!-- /results -->)", re.DOTALL)
 LOG = "metrics.jsonl.gz"
@@ -86,6 +94,40 @@ def block_tables(marker: argparse.Namespace, doc_dir: Path) -> str:
     return report.to_markdown(report.tables(built))
 
 
+def experiments(results: Path = RESULTS) -> list[Path]:
+    """The archived experiments: dirs with runs/ and the report made from them."""
+    return sorted(p.parent for p in results.glob("*/report.md") if (p.parent / "runs").is_dir())
+
+
+def experiment_report(exp: Path, root: Path = ROOT) -> tuple[dict, dict]:
+    """`cdreamer report` of exp/runs as run from `root` (run dirs named relative to it)."""
+    runs, refs = run_dirs(exp / "runs")
+    with contextlib.chdir(root):
+        built, groups = report.build([p.relative_to(root) for p in runs],
+                                     [p.relative_to(root) for p in refs])
+    if built["skipped"]:
+        reasons = "; ".join(f"{s['run_dir']}: {s['reason']}" for s in built["skipped"])
+        raise BlockError(f"report of {exp}: it skips {reasons}")
+    return built, groups
+
+
+def check_report(exp: Path, root: Path = ROOT) -> bool:
+    built, groups = experiment_report(exp, root)
+    texts = report.texts(built, report.image_plan(built, groups, exp))
+    same = True
+    for name in CHECKED:
+        committed = (exp / name).read_text()
+        diff = list(difflib.unified_diff(committed.splitlines(keepends=True),
+                                         texts[name].splitlines(keepends=True),
+                                         f"{exp / name} (as committed)", f"{exp / name} (from the raw logs)"))
+        sys.stdout.writelines(diff[:200])
+        if diff:
+            print(f"{exp / name}: differs from its runs' report; run python "
+                  "scripts/results_tables.py", file=sys.stderr)
+            same = False
+    return same
+
+
 def fill(text: str, doc_dir: Path) -> str:
     """The doc with every results block's body replaced by its runs' tables."""
     def body(match: re.Match) -> str:
@@ -106,13 +148,15 @@ def archive_path(run_dir: Path, into: Path) -> Path:
 
 
 def archive(run_dir: Path, path: Path) -> None:
-    """The run's log, gzipped, at `path`. The gzip header has no time stamp, so the same log
-    always gives the same bytes."""
+    """The run's log, gzipped, at `path`, and its config.yaml beside it. The gzip header has
+    no time stamp, so the same log always gives the same bytes."""
     source = log_path(run_dir)
     data = source.read_bytes()
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(gzip.compress(gzip.decompress(data) if source.suffix == ".gz" else data,
                                    compresslevel=9, mtime=0))
+    if (config := Path(run_dir) / "config.yaml").exists():
+        shutil.copyfile(config, path.parent / "config.yaml")
 
 
 def archive_all(dirs: list[Path], into: Path) -> int:
@@ -169,9 +213,14 @@ def main(argv: list[str] | None = None) -> int:
         return archive_all(args.archive, args.into)
     try:
         if args.check:
-            return 0 if all([check(doc) for doc in args.docs or DOCS]) else 1
+            checks = [check(doc) for doc in args.docs or DOCS]
+            checks += [] if args.docs else [check_report(exp) for exp in experiments()]
+            return 0 if all(checks) else 1
         for doc in args.docs or DOCS:
             write(doc)
+        for exp in [] if args.docs else experiments():
+            report.write(*experiment_report(exp), exp)
+            print(f"updated {exp}'s report", file=sys.stderr)
     except BlockError as e:
         print(f"{p.prog}: {e}", file=sys.stderr)
         return 1

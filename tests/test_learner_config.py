@@ -33,6 +33,23 @@ def test_presets_apply_left_to_right_and_overrides_last():
     ([], ["seed=-1"], "seed: invalid value -1"),
     ([], ["batch_size=16", "batch_length=50", "train_ratio=8", "run.max_lead=99"],
      "run.max_lead: 99 is below the 100 env steps one update needs"),
+    # values torch or the update would only refuse later, inside a worker or the learner
+    ([], ["world_model.lr=-1"], "world_model.lr: invalid value -1.0"),
+    ([], ["behavior.actor_lr=0"], "behavior.actor_lr: invalid value 0.0"),
+    ([], ["behavior.clip=-5"], "behavior.clip: invalid value -5.0"),
+    ([], ["world_model.kl_balance=2"], "world_model.kl_balance: invalid value 2.0"),
+    ([], ["world_model.kl_free=-1"], "world_model.kl_free: invalid value -1.0"),
+    ([], ["behavior.entropy=-1"], "behavior.entropy: invalid value -1.0"),
+    ([], ["l2.lam=-1"], "l2.lam: invalid value -1.0"),
+    ([], ["train_ratio=.inf"], "train_ratio: invalid value inf"),
+    ([], ["learner.prefetch=0"], "learner.prefetch: invalid value 0"),
+    (["dreamerv2"], ["behavior.horizon=1"], r"behavior.horizon: invalid value 1 \(at least 1; 2 with"),
+    ([], ["plan2explore.separate_policies=true"], "needs plan2explore.enabled=true"),
+    ([], ["behavior.returns=Arrival"], r"choose from \['arrival', 'next'\]"),
+    (["impala"], ["train_ratio=2"], "train_ratio: impala replays batch_size / fresh unrolls = 1"),
+    (["clear"], ["impala.replay_fraction=0.3"], "impala.replay_fraction: 0.3 must split"),
+    (["impala"], ["l2.enabled=true"], "l2.enabled: the Dreamer learner's; impala has none"),
+    (["impala"], ["impala.queue_steps=1000"], "impala.queue_steps: 1000 cannot hold"),
 ])
 def test_bad_settings_name_the_key(presets, overrides, message):
     with pytest.raises(ValueError, match=message):

@@ -131,6 +131,8 @@ def test_the_ci_of_at_most_four_runs_is_their_range():
         s = summarize(x)
         assert s["ci_is_range"] and s["ci"] == pytest.approx([x.min(), x.max()])
     assert not summarize(rng.random(5))["ci_is_range"]
+    tied = summarize([1.0] * 5)  # five equal runs: a true interval of no width, not "a range"
+    assert not tied["ci_is_range"] and tied["ci"] == [1.0, 1.0]
 
 
 def test_permutation_test_against_hand_counted_splits():
@@ -206,6 +208,24 @@ def test_a_run_of_a_method_on_other_tasks_is_skipped_by_name(tmp_path):
     report, _ = build([first, other])
     assert len(report["methods"]["fifo"]["runs"]) == 1
     assert report["skipped"][0]["run_dir"] == str(other) and "TaskC" in report["skipped"][0]["reason"]
+
+
+def test_runs_of_one_method_label_with_other_settings_are_not_pooled(tmp_path):
+    """A label names a config only as far as `method_label` looks: two runs whose config.yaml
+    differ beyond the seed (and keys only one version has) are not seeds of one method."""
+    runs = [write_run(tmp_path / f"s{seed}", log(RUN, method="dreamerv3/fifo", seed=seed))
+            for seed in range(4)]
+    base = {"seed": 0, "method": "", "behavior": {"returns": "next", "horizon": 15}}
+    (runs[0] / "config.yaml").write_text(json.dumps(base))
+    (runs[1] / "config.yaml").write_text(json.dumps({**base, "seed": 1, "impala": {"lr": 1.0}}))
+    (runs[2] / "config.yaml").write_text(json.dumps({**base, "seed": 2,
+                                                     "behavior": {"returns": "arrival", "horizon": 15}}))
+    (runs[3] / "config.yaml").write_text("[not, a, mapping]")
+    report, _ = build(runs)
+    assert [r["run_dir"] for r in report["methods"]["dreamerv3/fifo"]["runs"]] == [str(runs[0]), str(runs[1])]
+    reasons = {s["run_dir"]: s["reason"] for s in report["skipped"]}
+    assert "behavior.returns: 'next' -> 'arrival'" in reasons[str(runs[2])]
+    assert "not a mapping" in reasons[str(runs[3])]
 
 
 def without_run_dirs(report):

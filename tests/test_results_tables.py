@@ -124,6 +124,26 @@ def test_a_block_with_a_run_the_report_skips_or_a_bad_marker_fails(experiment, c
     assert "results block" in capsys.readouterr().err
 
 
+def test_an_experiments_report_is_rewritten_from_its_runs_and_a_stale_one_fails_the_check(
+        experiment, tmp_path, capsys):
+    doc, _ = experiment
+    exp = doc.parent / "exp"
+    report_text = lambda: (exp / "report.md").read_text()
+    (exp / "report.md").write_text("")
+    assert results_tables.experiments(doc.parent) == [exp]
+    from cdreamer import report
+    report.write(*results_tables.experiment_report(exp, root=tmp_path), exp)
+    assert "| fifo | average performance | 2 |" in report_text()
+    assert (exp / "seeds.png").stat().st_size > 0
+    assert results_tables.check_report(exp, root=tmp_path)
+    # a seed archived after the report was made: the report's n is stale
+    results_tables.archive(exp / "runs" / "fifo" / "seed1", exp / "runs" / "fifo" / "seed2" / "metrics.jsonl.gz")
+    capsys.readouterr()
+    assert not results_tables.check_report(exp, root=tmp_path)
+    out, err = capsys.readouterr()
+    assert "-| fifo | average performance | 2 |" in out and "differs from its runs' report" in err
+
+
 def test_the_repos_docs_are_what_their_raw_logs_give():
     """CI's check against hand edits: every block in README.md and docs/results/README.md, and
     every archived experiment (docs/results/EXP/runs) in a block."""

@@ -11,6 +11,7 @@ import time
 import pytest
 
 from cdreamer.records import RECORD_KEYS, read_records
+from cdreamer.run import code_version
 
 TASKS = ["MiniGrid-DoorKey-5x5-v0", "MiniGrid-SimpleCrossingS5N1", "MiniGrid-LavaCrossingS5N1"]
 STEPS = 600  # per task
@@ -125,6 +126,7 @@ def test_a_run_trains_evaluates_switches_tasks_and_survives_a_dead_actor(tmp_pat
     status = records(run_dir, "status")
     assert [s["event"] for s in status] == ["started", "worker_died", "worker_restarted", "finished"]
     assert status[2]["pid"] != victim
+    assert status[0]["code"] == code_version() is not None  # the commit the run was made at
     assert status[-1]["env_step"] >= 3 * STEPS
     assert not alive(status[0]["replay_pid"])  # the replay server was stopped
     assert list((run_dir / "tb").glob("events.out.tfevents.*"))
@@ -287,3 +289,8 @@ def test_a_lockstep_run_resumes_with_its_learner_count_and_weights(tmp_path, log
     assert all(r["actual_env_step"] - r["env_step"] <= ROUND for r in evals)
     resumed_at = next(r for r in records(run_dir, "status") if r["event"] == "resumed")["env_step"]
     assert all(r["policy_version"] > 0 for r in evals if r["env_step"] > resumed_at)
+    # exactly the updates the final env steps earn: none lost or repeated across the resume
+    final = next(r for r in records(run_dir, "status") if r["event"] == "finished")["env_step"]
+    earned = (final - 200) * 2 // (4 * 16)  # replay.prefill, train_ratio, batch_size x length
+    last = sorted((run_dir / "checkpoints").glob("learner-*.pt"))[-1]
+    assert int(last.stem.split("-")[1]) == earned, (last.name, final)
