@@ -49,7 +49,6 @@ from replay_server.sampling import SAMPLINGS
 log = logging.getLogger("cdreamer")
 POLL_S = 0.1  # the loop's longest wait for a worker, the evaluator or the learner
 LEARNER_POLL_S = 0.5
-RECOVERY_S = 300.0  # a dead worker that has not finished a call this long after is broken
 
 
 class RunError(RuntimeError):
@@ -418,9 +417,9 @@ class Run:
                 log.warning("worker %d died (%s); Ray restarts it", i, cause(e))
                 self.log.write({"kind": "status", "env_step": self.env_steps,
                                 "event": "worker_died", "worker": i})
-            elif time.monotonic() - self.died_at[i] > RECOVERY_S:
-                raise RunError(f"worker {i} died and has not finished a call in the "
-                               f"{RECOVERY_S:.0f} s since: {cause(e)}") from None
+            elif time.monotonic() - self.died_at[i] > (limit := self.config.run.worker_recovery_s):
+                raise RunError(f"worker {i} died and has not finished a call in the {limit:g} s "
+                               f"since (run.worker_recovery_s): {cause(e)}") from None
             # Queued before its next run call: the restarted actor starts on the current task
             # with the current weights (both calls are idempotent).
             if self.weights is not None:

@@ -160,7 +160,7 @@ POSITIVE = (
     "learner.publish_every", "learner.checkpoint_every", "learner.log_every",
     "replay.capacity_steps", "eval.every", "eval.episodes", "run.learner_cpus",
     *(f"run.{k}" for k in ("cycles", "time_limit", "actors", "envs_per_actor", "chunk_steps",
-                            "max_lead")),
+                            "max_lead", "worker_recovery_s")),
     *(f"model.{k}" for k in ("deter", "stoch", "classes", "hidden", "units", "layers",
                               "cnn_depth", "embed", "grid_embed", "grid_values")),
     "plan2explore.layers", "plan2explore.units",

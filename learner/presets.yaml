@@ -104,6 +104,7 @@ defaults:
     envs_per_actor: 4      # environments each worker steps, batched through one policy call
     chunk_steps: 25        # env steps per worker call; weights and task change between calls
     lockstep: false        # true: workers, learner and evaluator take turns in a fixed order, so a seed's run repeats exactly
+    worker_recovery_s: 300.0  # a worker dead this long without finishing a call fails the run
     max_lead: 1000         # env steps the actors may run ahead of the learner's train ratio (>= batch_size x batch_length / train_ratio, checked)
     actor_cpus: 0.5        # Ray resources of each worker ...
     learner_cpus: 1.0      # ... and of the learner (its torch threads)

@@ -1,12 +1,14 @@
 """`cdreamer train` / `cdreamer resume` end to end: real Ray (2 CPUs), a real replay server
 process, the real learner, two actor workers and the evaluator on a short CPU preset."""
 
+import contextlib
 import json
 import os
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -197,6 +199,41 @@ def test_stop_kill_and_resume_count_every_env_step_once(tmp_path, log, start_ser
         info = client.info()
     assert info["num_steps"] - info["num_episodes"] == final
     assert info["steps_received"] - info["episodes_received"] == final
+
+
+def children_named(parent: int, prefix: str) -> list[int]:
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            title = (stat.parent / "cmdline").read_bytes().split(b"\0")[0].decode()
+        except (OSError, IndexError):
+            continue
+        if int(fields[1]) == parent and title.startswith(prefix):
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+def test_a_worker_that_keeps_dying_fails_the_run_in_one_line(tmp_path, log):
+    """Fault injection: every worker process of this run is killed as soon as it appears, so
+    none finishes a call after its first death; after run.worker_recovery_s the run fails
+    naming the worker and the setting, with a `failed` record (no hang, no traceback)."""
+    run_dir = tmp_path / "run"
+    proc = train(run_dir, log, "run.worker_recovery_s=5")
+    wait_for(run_dir, lambda rs: any(r["kind"] == "actors" and all(r["pid"]) for r in rs), proc)
+    victim = next(r for r in records(run_dir, "actors") if all(r["pid"]))["pid"][0]
+    raylet = int(Path(f"/proc/{victim}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    end = time.monotonic() + 180
+    while proc.poll() is None and time.monotonic() < end:
+        for pid in children_named(raylet, "ray::EnvWorker"):  # this run's workers only
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        time.sleep(0.05)
+    assert proc.wait(60) != 0
+    text = output(log)
+    assert "died and has not finished a call in the 5 s since (run.worker_recovery_s)" in text
+    assert "Traceback" not in text
+    assert records(run_dir, "status")[-1]["event"] == "failed"
 
 
 def test_bad_config_and_unreachable_replay_server_are_one_clear_message(tmp_path):
