@@ -183,9 +183,10 @@ class Run:
                      "--sampling", cfg.sampling, "--seed", str(self.config.seed),
                      *(["--host", "0.0.0.0"] if cluster else []),
                      *([] if cfg.fsync else ["--no-fsync"])]
-            if self.config.algo in IMPALA_ALGOS:  # the fresh unrolls, each learned from once
+            if self.config.algo in IMPALA_ALGOS:  # the fresh unrolls, each learned from once;
+                # and CLEAR's replayed half waits for a first episode rather than failing
                 flags += ["--table", f"{QUEUE_TABLE}:capacity_steps={self.config.impala.queue_steps},"
-                                     "sampling=queue"]
+                                     "admission=fifo,sampling=queue", "--min-steps", "1"]
             token = {TOKEN_ENV: self.settings["token"]} if self.settings["token"] else {}
             (self.dir / "logs").mkdir(exist_ok=True)
             with open(self.dir / "logs" / "replay_server.log", "a") as err:  # token not in argv
