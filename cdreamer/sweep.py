@@ -5,8 +5,10 @@ every (variant, seed) as a trial on a Ray cluster, then the report.
     cdreamer sweep ... --ray-address 10.0.0.1:6379 --dir sweeps/mg3
 
 A variant is `+`-joined parts, each a replay admission (fifo, reservoir, coverage,
-random-evict), a replay sampling (uniform, recent, reward, uncertainty) or a preset (p2e); the
-variant is also the trial's `method`. Each trial is a full run (its own replay server, learner,
+random-evict), a replay sampling (uniform, recent, reward, uncertainty) or a preset (p2e,
+impala, clear); `-xK` at its end runs K times the preset's env steps per task, evaluated K times
+as far apart (`clear-x10`, the paper's 10x budget for the baselines); the variant is also the
+trial's `method`. Each trial is a full run (its own replay server, learner,
 workers, evaluator) in its own placement group holding what its parts ask for (learner CPUs/GPUs,
 one bundle per worker), so Ray places it by its needs and queues the rest. Run dirs are
 DIR/VARIANT/seedK (and DIR/single-task/TASK/seedK for the forward-transfer references), so
@@ -18,6 +20,7 @@ under the new label. A failed trial is retried once (resuming its run dir), then
 
 import argparse
 import logging
+import re
 import signal
 import sys
 from pathlib import Path
@@ -54,10 +57,20 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+BUDGET = re.compile(r"(?P<base>.+)-x(?P<times>[1-9][0-9]{0,3})")  # e.g. clear-x10
+
+
+def budget_times(variant: str) -> tuple[str, int]:
+    """(the variant without its budget suffix, the multiple of the preset's env steps)."""
+    match = BUDGET.fullmatch(variant)
+    return (match["base"], int(match["times"])) if match else (variant, 1)
+
+
 def variant_overrides(variant: str) -> tuple[list[str], list[str]]:
-    """(extra presets, overrides) of one variant name."""
+    """(extra presets, overrides) of one variant name; `-xK` at its end (`clear-x10`) is
+    applied by `trials`, which knows the steps it multiplies."""
     presets, overrides = [], [f"method={variant}"]
-    for part in variant.split("+"):
+    for part in budget_times(variant)[0].split("+"):
         if part in ADMISSIONS:
             overrides.append(f"replay.admission={part}")
         elif part in SAMPLINGS:
@@ -74,6 +87,12 @@ def trials(args) -> list[tuple[Path, Config]]:
     out = []
     for variant in args.variants:
         presets, overrides = variant_overrides(variant)
+        times = budget_times(variant)[1]
+        if times > 1:  # K x every task's steps, and evaluations K x as far apart
+            base = load(args.preset + presets, args.overrides + overrides)
+            steps = [s * times for s in base.run.steps_per_task]
+            overrides = overrides + [f"run.steps_per_task={steps}",
+                                     f"eval.every={base.eval.every * times}"]
         for seed in args.seeds:
             config = load(args.preset + presets, args.overrides + overrides + [f"seed={seed}"])
             check(config)

@@ -125,6 +125,21 @@ def test_seeds_and_variants_are_checked():
     assert "Traceback" not in repeated.stderr
 
 
+def test_the_paper_baselines_and_a_ten_times_budget_are_variants(tmp_path):
+    resolved = {config.method: config for _, config in trials(argparse.Namespace(
+        preset=["minigrid3-cpu"], overrides=[], variants=["clear", "impala-x10", "fifo-x2"],
+        seeds=[0], dir=tmp_path, single_task_refs=False))}
+    base = load(["minigrid3-cpu"])
+    assert resolved["clear"].algo == "clear" and resolved["clear"].replay.admission == "reservoir"
+    assert resolved["clear"].run.steps_per_task == base.run.steps_per_task
+    x10 = resolved["impala-x10"]
+    assert x10.algo == "impala" and x10.run.steps_per_task == [10 * s for s in base.run.steps_per_task]
+    assert x10.eval.every == 10 * base.eval.every
+    assert resolved["fifo-x2"].run.steps_per_task == [2 * s for s in base.run.steps_per_task]
+    with pytest.raises(ValueError, match="'impala-x0' in 'impala-x0' is not an admission"):
+        variant_overrides("impala-x0")
+
+
 def sweep_trials(directory, presets=("minigrid3-cpu",), overrides=TRIAL):
     """The trials `cdreamer sweep --seeds 0 --variants fifo --single-task-refs` resolves."""
     return trials(argparse.Namespace(preset=list(presets), overrides=list(overrides),
