@@ -126,14 +126,15 @@ def learner_alone(updates: int = 60) -> float:
             server.wait(60)
 
 
-def system(seconds: float, train_ratio: float) -> dict:
-    """A real `cdreamer train` for `seconds`, then SIGINT; rates from its records."""
-    settings = [f"train_ratio={train_ratio}", "replay.prefill=500", "run.max_lead=100",
-                "learner.log_every=20"]
+def system(seconds: float, train_ratio: float | None, presets: tuple[str, ...] = ()) -> dict:
+    """A real `cdreamer train --preset minigrid3-cpu PRESETS...` for `seconds`, then SIGINT;
+    rates from its records (`train_ratio` None: the presets' own)."""
+    settings = [*([f"train_ratio={train_ratio}", "replay.prefill=500", "run.max_lead=100"]
+                  if train_ratio else []), "learner.log_every=20"]
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp) / "run"
         proc = subprocess.Popen([sys.executable, "-m", "cdreamer", "train", "--preset",
-                                 "minigrid3-cpu", "--run-dir", str(run_dir), "--num-cpus", "2",
+                                 "minigrid3-cpu", *presets, "--run-dir", str(run_dir), "--num-cpus", "2",
                                  "--no-progress", "--actors", "2", "--set", *settings],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         time.sleep(seconds)
@@ -143,7 +144,8 @@ def system(seconds: float, train_ratio: float) -> dict:
     train = [r for r in records if r["kind"] == "train"]
     first, last = train[0], train[-1]
     window_s = last["time"] - first["time"]
-    return {"seconds": seconds, "actors": 2, "settings": settings, "train_ratio": train_ratio,
+    return {"seconds": seconds, "actors": 2, "presets": ["minigrid3-cpu", *presets],
+            "settings": settings, "train_ratio": train_ratio,
             "updates": last["updates"], "env_steps": last["env_step"],
             "updates_per_s": (last["updates"] - first["updates"]) / window_s,
             "env_steps_per_s": (last["env_step"] - first["env_step"]) / window_s}
