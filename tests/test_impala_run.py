@@ -1,11 +1,9 @@
 """IMPALA and CLEAR as methods of `cdreamer train | resume | report`: the same workers, replay
 server (a queue table of unrolls beside the episodes), evaluator and records as Dreamer."""
 
-import signal
-
 from cdreamer.records import RECORD_KEYS
 from cdreamer.report import build
-from tests.test_train import SHORT, STEPS, TASKS, cdreamer, evaluated, log, output, records, wait_for  # noqa: F401
+from tests.test_train import SHORT, STEPS, TASKS, cdreamer, log, output, records, stop_and_resume  # noqa: F401
 
 SETTINGS = [f"run.steps_per_task=[{STEPS}]", "run.time_limit=40", "run.chunk_steps=10",
             "run.max_lead=200", f"eval.every={STEPS}", "eval.episodes=2", "learner.log_every=3",
@@ -14,14 +12,8 @@ SETTINGS = [f"run.steps_per_task=[{STEPS}]", "run.time_limit=40", "run.chunk_ste
 
 def test_clear_trains_stops_resumes_and_its_records_are_every_methods(tmp_path, log):  # noqa: F811
     run_dir = tmp_path / "run"
-    proc = cdreamer("train", "--preset", "minigrid3-cpu", "clear", "--run-dir", str(run_dir),
-                    *SHORT, "--set", *SETTINGS, log=log)
-    wait_for(run_dir, lambda rs: evaluated(STEPS)(rs) and any(r["kind"] == "train" for r in rs),
-             proc)
-    proc.send_signal(signal.SIGINT)
-    assert proc.wait(120) == 0, output(log)
-    proc = cdreamer("resume", str(run_dir), *SHORT, log=log)
-    assert proc.wait(300) == 0, output(log)
+    stop_and_resume(run_dir, cdreamer("train", "--preset", "minigrid3-cpu", "clear", "--run-dir",
+                                      str(run_dir), *SHORT, "--set", *SETTINGS, log=log), log)
     assert "Traceback" not in output(log)
 
     assert records(run_dir, "run")[0]["method"] == "clear"

@@ -54,6 +54,16 @@ def evaluated(step):
     return lambda rs: any(r["kind"] == "eval" and r["env_step"] >= step for r in rs)
 
 
+def stop_and_resume(run_dir, proc, log) -> None:
+    """Once the run has evaluated at STEPS and trained: SIGINT, then `resume` to its end."""
+    wait_for(run_dir, lambda rs: evaluated(STEPS)(rs) and any(r["kind"] == "train" for r in rs),
+             proc)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(120) == 0, output(log)
+    proc = cdreamer("resume", str(run_dir), *SHORT, log=log)
+    assert proc.wait(300) == 0, output(log)
+
+
 def alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -310,13 +320,7 @@ def test_a_lockstep_run_resumes_with_its_learner_count_and_weights(tmp_path, log
     """After a stop and `resume`, lockstep trains only the updates still earned (the train
     ratio holds), the workers get the resumed weights, and every evaluation is on time."""
     run_dir = tmp_path / "run"
-    proc = train(run_dir, log, "run.lockstep=true")
-    wait_for(run_dir, lambda rs: evaluated(STEPS)(rs) and any(r["kind"] == "train" for r in rs),
-             proc)
-    proc.send_signal(signal.SIGINT)
-    assert proc.wait(120) == 0, output(log)
-    proc = cdreamer("resume", str(run_dir), *SHORT, log=log)
-    assert proc.wait(300) == 0, output(log)
+    stop_and_resume(run_dir, train(run_dir, log, "run.lockstep=true"), log)
     trains = records(run_dir, "train")
     updates = [r["updates"] for r in trains]
     assert updates == sorted(set(updates)), updates  # none done twice
