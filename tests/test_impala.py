@@ -120,3 +120,20 @@ def test_impala_solves_an_empty_room_in_a_bounded_number_of_steps():
     while collector.env_steps < 30_000:
         agent.update(collector.batch(agent.config.batch_size, agent.config.batch_length + 1))
     assert greedy_success(agent, time_limit) >= 0.9
+
+
+def test_pixels_go_through_the_nature_cnn_and_update():
+    torch.manual_seed(0)
+    config = load(["minigrid3-cpu", "impala"], ["run.obs_mode=pixels"])
+    agent = ImpalaAgent((64, 64, 3), "uint8", 7, config)
+    assert type(agent.net.encoder).__name__ == "NatureEncoder"
+    B, L, g = 2, config.batch_length + 1, torch.Generator().manual_seed(0)
+    action = torch.nn.functional.one_hot(torch.randint(0, 7, (B, L), generator=g), 7).float()
+    batch = {"obs": torch.randint(0, 256, (B, L, 64, 64, 3), generator=g, dtype=torch.uint8),
+             "action": action, "reward": torch.zeros(B, L), "is_first": torch.arange(L).expand(B, L) == 0,
+             "is_terminal": torch.zeros(B, L, dtype=torch.bool), "valid": torch.ones(B, L, dtype=torch.bool),
+             "behaviour_logits": torch.zeros(B, L, 7), "behaviour_value": torch.zeros(B, L)}
+    before = [p.clone() for p in agent.parameters()]
+    metrics = agent.update(batch)
+    assert all(np.isfinite(v) for v in metrics.values())
+    assert any(not torch.equal(a, b) for a, b in zip(before, agent.parameters()))
