@@ -82,8 +82,8 @@ def build(run_dirs: list[Path], ref_dirs: list[Path] = (), performance: str = "s
         except (OSError, yaml.YAMLError, ValueError) as e:
             skipped.append({"run_dir": str(run_dir), "reason": f"config.yaml: {e}"})
             continue
-        if config is not None:
-            first_dir, first = configs.setdefault(run.method, (run_dir, config))
+        if config is not None and run.method in configs:
+            first_dir, first = configs[run.method]
             if changes := config_changes(first, config):
                 skipped.append({"run_dir": str(run_dir), "reason": f"its config.yaml differs from "
                                 f"{first_dir}'s ({'; '.join(changes[:3])}): one method, one config"})
@@ -97,6 +97,8 @@ def build(run_dirs: list[Path], ref_dirs: list[Path] = (), performance: str = "s
             metrics = run_metrics(run)  # no reference for some task: no forward transfer
         groups[run.method].append(run)
         per_run[run.method].append({"run_dir": str(run_dir), **metrics})
+        if config is not None:  # the reference: the first run of the method the report takes
+            configs.setdefault(run.method, (run_dir, config))
     methods = {}
     for method, rows in per_run.items():
         summary = {m: summarize([r[m] for r in rows], reps, seed)

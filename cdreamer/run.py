@@ -38,7 +38,7 @@ from actors.evaluator import RemoteEvaluator
 from actors.schedule import TaskSchedule, from_config
 from actors.worker import RemoteEnvWorker
 from cdreamer.records import RunLog, read_records
-from learner.config import IMPALA_ALGOS, QUEUE_TABLE, Config, env_step_table, from_snapshot
+from learner.config import IMPALA_ALGOS, QUEUE_TABLE, Config, env_step_table, fresh_unrolls, from_snapshot
 from learner.remote import RemoteLearner
 from replay_server.admission import ADMISSIONS
 from replay_server.cli import TOKEN_ENV
@@ -202,7 +202,10 @@ class Run:
         return address
 
     def _env_steps(self) -> int:
+        """Env steps received; also notes the queue's backlog (IMPALA: the transitions of the
+        unrolls not yet handed out)."""
         info = self.replay.info(table=env_step_table(self.config))
+        self.backlog = (info["num_steps"] - info["num_episodes"], info["num_episodes"])
         return info["steps_received"] - info["episodes_received"]
 
     def stop(self, event: str = "stopped") -> None:
@@ -290,8 +293,11 @@ class Run:
         self.env_steps = self._env_steps()
         self._follow_schedule()
         cfg = self.config
-        earned = int(max(0, self.env_steps - cfg.replay.prefill) * cfg.train_ratio
-                     // (cfg.batch_size * cfg.batch_length))
+        if cfg.algo in IMPALA_ALGOS:  # every whole batch of fresh unrolls the queue holds
+            earned = self.status.get("updates", 0) + self.backlog[1] // fresh_unrolls(cfg)
+        else:
+            earned = int(max(0, self.env_steps - cfg.replay.prefill) * cfg.train_ratio
+                         // (cfg.batch_size * cfg.batch_length))
         # Nothing earned yet: the learner may still be waiting for a first episode.
         if earned > self.status.get("updates", 0):
             self._take_status(self._learner_call(self.learner.train.remote(
@@ -396,6 +402,8 @@ class Run:
     def _submit_runs(self) -> None:
         cfg = self.config
         learned = cfg.replay.prefill + self.status.get("replayed_steps", 0) / cfg.train_ratio
+        if cfg.algo in IMPALA_ALGOS:  # what left the queue, learned or lost (a stop's prefetch)
+            learned = self.env_steps - self.backlog[0]
         # Not past the current phase's end: the driver switches task before more runs start,
         # so a phase overshoots by at most one run per worker and the episodes then unfinished.
         limit = min(self.schedule.phases[self.phase][2], learned + cfg.run.max_lead)

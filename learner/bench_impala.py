@@ -5,8 +5,9 @@ environment gives one core in the same run.
 - bare: `actors.bench.bare_rate`, the raw Gymnasium DoorKey-5x5 (symbolic), random actions.
 - impala / clear: `ImpalaAgent.update` under `--preset minigrid3-cpu impala|clear` on two fixed
   batches of real unrolls (collected once with the untrained policy, padded as the replay server
-  pads them), 1 torch thread; frames consumed = the batch's fresh transitions (8 x 20: CLEAR's
-  replayed half is not new experience), over the median seconds per update.
+  pads them), 1 torch thread; frames consumed = the fresh rows' valid transitions (at most
+  8 x 20). CLEAR's other 8 rows are more of the same unrolls marked replayed: the figure is the
+  cost of its update, not of sampling its table.
 
 - system (`--system-seconds`, 0 to skip): `cdreamer train --preset minigrid3-cpu impala` with
   2 actors on 2 CPUs (actors.bench.system), env steps/s from its first to last learner record,
@@ -67,15 +68,20 @@ def unroll_batches(agent: ImpalaAgent, count: int, seed: int = 0) -> list[dict[s
     return out
 
 
+def fresh_transitions(batch: dict[str, torch.Tensor]) -> int:
+    """The fresh rows' transitions (both steps valid), padding left out."""
+    valid = batch["valid"] if "source" not in batch else batch["valid"][batch["source"] == 0]
+    return int((valid[:, :-1] & valid[:, 1:]).sum())
+
+
 def learner_rate(agent: ImpalaAgent, batches: list, seconds: float) -> float:
     """Fresh env frames consumed per second."""
-    config = agent.config
-    fresh = (config.batch_size - round(config.batch_size * config.impala.replay_fraction)) * config.batch_length
-    updates, start = 0, time.perf_counter()
+    updates, frames, start = 0, 0, time.perf_counter()
     while time.perf_counter() - start < seconds or updates < 2:
-        agent.update(batches[updates % len(batches)])
-        updates += 1
-    return fresh * updates / (time.perf_counter() - start)
+        batch = batches[updates % len(batches)]
+        agent.update(batch)
+        updates, frames = updates + 1, frames + fresh_transitions(batch)
+    return frames / (time.perf_counter() - start)
 
 
 def system_rate(seconds: float) -> dict:

@@ -16,6 +16,11 @@ IMPALA_ALGOS = ("impala", "clear")
 QUEUE_TABLE = "unrolls"  # the replay table of fresh unrolls the IMPALA learner consumes
 
 
+def fresh_unrolls(config) -> int:
+    """IMPALA/CLEAR: the unrolls an update takes from the queue (the rest are replayed)."""
+    return config.batch_size - round(config.batch_size * config.impala.replay_fraction)
+
+
 def env_step_table(config) -> str:
     """The replay table whose steps count the run's env steps: the one every transition
     reaches (the default table of episodes; for IMPALA and CLEAR the queue of unrolls)."""
@@ -261,9 +266,12 @@ def _check_impala(config: Config) -> None:
         raise ValueError(f"train_ratio: {config.algo} replays batch_size / fresh unrolls = "
                          f"{ratio:g} steps per env step (impala.replay_fraction "
                          f"{cfg.replay_fraction:g}), got {config.train_ratio:g}")
-    for key in ("l2.enabled", "plan2explore.enabled"):
+    for key in ("l2.enabled", "plan2explore.enabled", "compile"):
         if _get(config, key):
             raise ValueError(f"{key}: the Dreamer learner's; {config.algo} has none")
+    if config.replay.prefill:
+        raise ValueError(f"replay.prefill: {config.algo} learns from the first unrolls on (it "
+                         f"acts with its own policy from the start), got {config.replay.prefill}")
     # Unconsumed unrolls: at most the workers' lead, one chunk per env and the open unrolls.
     held = run.max_lead + run.actors * run.envs_per_actor * (run.chunk_steps + config.batch_length + 1)
     if cfg.queue_steps < held:

@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from learner.behavior import choose
-from learner.config import QUEUE_TABLE
+from learner.config import QUEUE_TABLE, fresh_unrolls
 from learner.nets import NatureEncoder, copy_weights, make_encoder, obs_kind
 from learner.vtrace import (action_logp, baseline_loss, entropy_loss, policy_cloning_loss,
                             policy_gradient_loss, value_cloning_loss, vtrace)
@@ -91,9 +91,9 @@ class ImpalaAgent(nn.Module):
     def sources(self) -> list[tuple[str, int, int]]:
         """(table, rows, sequence length) of each part of a batch: fresh unrolls from the
         queue, then (CLEAR) windows of the persistent table's episodes."""
-        config = self.config
-        replayed = round(config.batch_size * config.impala.replay_fraction)
-        parts = [(QUEUE_TABLE, config.batch_size - replayed, config.batch_length + 1)]
+        config, fresh = self.config, fresh_unrolls(self.config)
+        parts = [(QUEUE_TABLE, fresh, config.batch_length + 1)]
+        replayed = config.batch_size - fresh
         return parts + ([("", replayed, config.batch_length + 1)] if replayed else [])
 
     def num_parameters(self) -> dict[str, int]:

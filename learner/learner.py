@@ -29,6 +29,7 @@ from replay_server.client import ReplayClient
 
 log = logging.getLogger("learner")
 KEEP_CHECKPOINTS = 2
+QUEUE_WAIT_S = 1.0  # IMPALA: the longest wait for the queue before checking for a stop
 
 
 class FilePublisher:
@@ -110,15 +111,26 @@ class Learner:
         logged window's metrics."""
         cfg = self.config
         steps_per_batch = cfg.batch_size * cfg.batch_length
-        with self._batches() as batches:
-            while not should_stop() and (max_updates is None or self.counters["updates"] < max_updates):
-                t0 = time.monotonic()
-                env_steps = self._wait_for_ratio(steps_per_batch, should_stop)
-                if env_steps is None:
-                    break
-                batch = self._to_device(next(batches))
-                self._waited += time.monotonic() - t0
-                self._update(batch, env_steps)
+        impala = cfg.algo in IMPALA_ALGOS
+        more = lambda: not should_stop() and (  # noqa: E731
+            max_updates is None or self.counters["updates"] < max_updates)
+        while more():
+            # IMPALA learns each unroll as the queue hands it out, so the queue paces it; it
+            # waits for one in turns of QUEUE_WAIT_S, so that a stop is seen while it waits.
+            try:
+                with self._batches(timeout_seconds=QUEUE_WAIT_S if impala else 0.0) as batches:
+                    while more():
+                        t0 = time.monotonic()
+                        env_steps = self._env_step_count() if impala else \
+                            self._wait_for_ratio(steps_per_batch, should_stop)
+                        if env_steps is None:
+                            break
+                        batch = self._to_device(next(batches))
+                        self._waited += time.monotonic() - t0
+                        self._update(batch, env_steps)
+            except grpc.RpcError as e:
+                if not impala or e.code() != grpc.StatusCode.DEADLINE_EXCEEDED:
+                    raise
         self.save_checkpoint()
         return self.last_window
 
@@ -138,22 +150,35 @@ class Learner:
             self.records = None
 
     @contextlib.contextmanager
-    def _batches(self, num_batches: int = 0) -> Iterator[Iterator[dict[str, np.ndarray]]]:
+    def _batches(self, num_batches: int = 0, timeout_seconds: float = 0.0
+                 ) -> Iterator[Iterator[dict[str, np.ndarray]]]:
         """Batches as the agent's `sources()` ask (num_batches of them; 0: no end): one table's
         batch as the server sends it, or the parts of several stacked along B with `source`
-        [B], each row's part."""
-        sources = self.agent.sources()
+        [B], each row's part. `timeout_seconds` bounds the wait for each of the first part's
+        (DEADLINE_EXCEEDED; 0: none)."""
+        (table, rows, length), *others = self.agent.sources()
         with contextlib.ExitStack() as stack:
-            streams = [stack.enter_context(self.replay.sample(
+            first = stack.enter_context(self.replay.sample(
                 rows, length, num_batches=num_batches, prefetch=self.config.learner.prefetch,
-                table=table)) for table, rows, length in sources]
-            if len(streams) == 1:
-                yield streams[0]
-                return
-            sizes = [rows for _, rows, _ in sources]
-            source = np.repeat(np.arange(len(sources)), sizes)
-            yield ({**{k: np.concatenate([p[k] for p in parts]) for k in parts[0]}, "source": source}
-                   for parts in zip(*streams))
+                timeout_seconds=timeout_seconds, table=table))
+            yield first if not others else self._stacked(first, others, stack)
+
+    def _stacked(self, first: Iterator, others: list, stack: contextlib.ExitStack) -> Iterator[dict]:
+        """The first source's batches with the others' rows stacked under them (`source` [B]);
+        until every other table holds an episode, the first's alone (as CLEAR's learner uses
+        its fresh batch alone while its replay buffer is empty)."""
+        streams = None
+        for batch in first:
+            if streams is None and all(self.replay.info(table=t)["num_episodes"] for t, _, _ in others):
+                streams = [stack.enter_context(self.replay.sample(
+                    rows, length, prefetch=self.config.learner.prefetch, table=t))
+                    for t, rows, length in others]
+            if streams is None:
+                yield batch
+                continue
+            parts = [batch, *(next(s) for s in streams)]
+            source = np.repeat(np.arange(len(parts)), [len(p["valid"]) for p in parts])
+            yield {**{k: np.concatenate([p[k] for p in parts]) for k in batch}, "source": source}
 
     def _update(self, batch: dict[str, torch.Tensor], env_steps: int) -> None:
         """One update, then whatever falls due after it: publishing, a checkpoint, a log."""
@@ -181,6 +206,11 @@ class Learner:
             self.last_window = last
             self._window, self._window_start, self._waited = defaultdict(list), time.monotonic(), 0.0
 
+    def _env_step_count(self) -> int:
+        info = self.replay.info(table=env_step_table(self.config))
+        self._env_steps = info["steps_received"] - info["episodes_received"]
+        return self._env_steps
+
     def _wait_for_ratio(self, steps_per_batch: int, should_stop) -> int | None:
         """Blocks until one more update keeps replayed <= train_ratio x env steps received;
         returns the env steps received (None if asked to stop while waiting). Env steps are
@@ -191,9 +221,7 @@ class Learner:
         while self._env_steps < needed:  # ask the server only once the known count is used up
             if should_stop():
                 return None
-            info = self.replay.info(table=env_step_table(cfg))
-            self._env_steps = info["steps_received"] - info["episodes_received"]
-            if self._env_steps < needed:
+            if self._env_step_count() < needed:
                 time.sleep(0.05)
         return self._env_steps
 

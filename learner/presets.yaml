@@ -153,9 +153,9 @@ impala:
   batch_length: 20
   train_ratio: 1.0
   replay: {prefill: 0}
-  # the behaviour policy as fresh as monobeast's (actors take the newest weights per unroll);
-  # an update here is 160 env steps, where a Dreamer update is 8
-  learner: {publish_every: 1, log_every: 20}
+  # an update here is 160 env steps, where a Dreamer update is 8: weights to the workers after
+  # every one (they take them at the driver's next poll), a checkpoint every 4k env steps
+  learner: {publish_every: 1, log_every: 20, checkpoint_every: 25}
 clear:
   presets: [impala]
   algo: clear
