@@ -170,6 +170,7 @@ class Run:
             self._take_status(self._learner_call(self.learner.status.remote()))
         self.collected: dict[str, list] = {}  # task -> [episodes, return sum, successes] since the last eval
         self.died_at: list[float | None] = [None for _ in self.workers]  # since the last finished call
+        self.death_cause: dict[int, str] = {}  # each worker's latest failure
         self.log.write({"kind": "status", "env_step": self.env_steps,
                         "event": "resumed" if evals else "started", "code": code_version(),
                         "replay_address": address,
@@ -272,6 +273,7 @@ class Run:
             self._round()
             return
         self.env_steps = self._env_steps()
+        self._check_recovery()
         self._poll_learner()
         self._follow_schedule()
         self._evaluate()
@@ -288,7 +290,9 @@ class Run:
         for i, worker in enumerate(self.workers):
             ref = worker.run.remote(self.config.run.chunk_steps)
             self.runs[ref] = i
-            ray.wait([ref])
+            if not ray.wait([ref], timeout=self.config.run.worker_recovery_s)[0]:
+                raise RunError(f"worker {i} did not finish a chunk in "
+                               f"{self.config.run.worker_recovery_s:g} s (run.worker_recovery_s)")
             self._finish_run(ref)
         self.env_steps = self._env_steps()
         self._follow_schedule()
@@ -415,20 +419,28 @@ class Run:
                 if i not in busy:
                     self.runs[worker.run.remote(cfg.run.chunk_steps)] = i
 
+    def _check_recovery(self) -> None:
+        """A worker dead for run.worker_recovery_s without finishing a call fails the run, also
+        when its calls neither fail nor return (a restart that hangs)."""
+        limit = self.config.run.worker_recovery_s
+        for i, died in enumerate(self.died_at):
+            if died is not None and time.monotonic() - died > limit:
+                raise RunError(f"worker {i} died and has not finished a call in the {limit:g} s "
+                               f"since (run.worker_recovery_s): {self.death_cause[i]}")
+
     def _finish_run(self, ref) -> None:
         i = self.runs.pop(ref)
         try:
             self.worker_state[i] = state = ray.get(ref)
         except ray.exceptions.RayActorError as e:  # Ray restarts it
             # Calls made while Ray restarts it fail too: the first failure starts the clock.
+            self.death_cause[i] = cause(e)
             if self.died_at[i] is None:
                 self.died_at[i] = time.monotonic()
                 log.warning("worker %d died (%s); Ray restarts it", i, cause(e))
                 self.log.write({"kind": "status", "env_step": self.env_steps,
                                 "event": "worker_died", "worker": i})
-            elif time.monotonic() - self.died_at[i] > (limit := self.config.run.worker_recovery_s):
-                raise RunError(f"worker {i} died and has not finished a call in the {limit:g} s "
-                               f"since (run.worker_recovery_s): {cause(e)}") from None
+            self._check_recovery()
             # Queued before its next run call: the restarted actor starts on the current task
             # with the current weights (both calls are idempotent).
             if self.weights is not None:
