@@ -28,7 +28,9 @@ def test_clear_trains_stops_resumes_and_its_records_are_every_methods(tmp_path, 
     assert all(r["policy_version"] > 0 for r in evals if r["env_step"] >= 2 * STEPS)
     trains = records(run_dir, "train")
     updates = [r["updates"] for r in trains]
-    assert updates == sorted(set(updates)) and updates[-1] > updates[0]
+    # (the driver logs the learner's latest record at each poll: on a fast machine few of them)
+    assert trains and updates == sorted(set(updates))
+    assert learned(run_dir) > updates[0]
     assert all({"policy_cloning_loss", "value_cloning_loss", "importance_ratio"} <= set(r) for r in trains)
     # each update: 8 fresh unrolls of 20 transitions (the train ratio 2 counts the replayed 8 too)
     assert all(r["train_ratio"] <= 2 * (1 + 320 / r["env_step"]) for r in trains)
@@ -36,6 +38,11 @@ def test_clear_trains_stops_resumes_and_its_records_are_every_methods(tmp_path, 
     assert set(final) == set(TASKS)  # the reservoir still holds the first task's episodes
     report, _ = build([run_dir])
     assert not report["skipped"] and list(report["methods"]) == ["clear"]
+
+
+def learned(run_dir) -> int:
+    """The update count of the learner's last checkpoint (one is written at every stop)."""
+    return int(sorted((run_dir / "checkpoints").glob("learner-*.pt"))[-1].stem.split("-")[1])
 
 
 def test_clear_in_lockstep_starts_before_any_episode_has_ended(tmp_path, log):  # noqa: F811
@@ -48,9 +55,8 @@ def test_clear_in_lockstep_starts_before_any_episode_has_ended(tmp_path, log):  
     assert proc.wait(300) == 0, output(log)
     status = records(run_dir, "status")
     assert status[-1]["event"] == "finished"
-    last = sorted((run_dir / "checkpoints").glob("learner-*.pt"))[-1]
     # lockstep: every whole batch of 8 fresh unrolls was learned
-    assert int(last.stem.split("-")[1]) >= status[-1]["env_step"] // (8 * 20) - 8
+    assert learned(run_dir) >= status[-1]["env_step"] // (8 * 20) - 8
 
 
 def test_a_killed_impala_run_resumes_and_finishes(tmp_path, log):  # noqa: F811
@@ -70,5 +76,4 @@ def test_a_killed_impala_run_resumes_and_finishes(tmp_path, log):  # noqa: F811
     assert proc.wait(300) == 0, output(log)
     assert [s["event"] for s in records(run_dir, "status")] == ["started", "resumed", "finished"]
     assert [r["env_step"] for r in records(run_dir, "eval") if r["task"] == TASKS[0]][-1] == 3 * STEPS
-    trains = records(run_dir, "train")
-    assert trains[-1]["updates"] > trains[0]["updates"]
+    assert learned(run_dir) > records(run_dir, "train")[0]["updates"]  # it went on learning
