@@ -341,9 +341,8 @@ class Run:
         if self.poll is not None and _ready(self.poll):
             status = ray.get(self.poll)
             self.poll = None
-            metrics = status["last_metrics"]
-            if metrics and metrics["updates"] != self.status.get("last_metrics", {}).get("updates"):
-                self._log_train(metrics)
+            for record in status.pop("records"):  # every one since the last poll
+                self._log_train(record)
             self._take_status(status)
         if self.poll is None and time.monotonic() >= self.next_poll:
             self.poll = self.learner.status.remote()

@@ -15,7 +15,7 @@ import json
 import logging
 import os
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -29,6 +29,7 @@ from replay_server.client import ReplayClient
 
 log = logging.getLogger("learner")
 KEEP_CHECKPOINTS = 2
+MAX_PENDING = 1000  # train records kept for the driver to take (a plain `python -m learner` takes none)
 QUEUE_WAIT_S = 1.0  # IMPALA: the longest wait for the queue before checking for a stop
 
 
@@ -88,7 +89,7 @@ class Learner:
         self._phase = 0  # the latest phase announced, from another thread; applied between updates
         self.last_metrics: dict = {}  # the latest logged record
         self.last_window: dict = {}  # its metrics
-        self.records: list[dict] | None = None  # inside `train`: the records logged so far
+        self.records: deque[dict] = deque(maxlen=MAX_PENDING)  # logged, not yet taken
         self._window, self._window_start, self._waited = defaultdict(list), time.monotonic(), 0.0
         self.checkpoints = self.run_dir / "checkpoints"
         self.checkpoints.mkdir(exist_ok=True)
@@ -139,15 +140,16 @@ class Learner:
         the call starts, with no pacing of its own (the caller counts what `env_steps` earn),
         in task `phase`. Returns the train records logged meanwhile."""
         self.task_boundary(phase)
-        self.records = []
-        try:
-            if updates > 0:
-                with self._batches(updates) as batches:
-                    for batch in batches:
-                        self._update(self._to_device(batch), env_steps)
-            return self.records
-        finally:
-            self.records = None
+        if updates > 0:
+            with self._batches(updates) as batches:
+                for batch in batches:
+                    self._update(self._to_device(batch), env_steps)
+        return self.take_records()
+
+    def take_records(self) -> list[dict]:
+        """The train records logged since the last take (at most MAX_PENDING); safe from
+        another thread while the learner logs."""
+        return [self.records.popleft() for _ in range(len(self.records))]
 
     @contextlib.contextmanager
     def _batches(self, num_batches: int = 0, timeout_seconds: float = 0.0
@@ -243,8 +245,7 @@ class Learner:
         with open(self.run_dir / "learner_metrics.jsonl", "a") as f:
             f.write(json.dumps(record) + "\n")
         self.last_metrics = record
-        if self.records is not None:
-            self.records.append(record)
+        self.records.append(record)
         log.info("update %d: wm %.3f, imagined return %.3f, %.2f updates/s", record["updates"],
                  metrics.get("world_model_loss", float("nan")),
                  metrics.get("task_imagined_return", float("nan")), metrics["updates_per_s"])

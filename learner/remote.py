@@ -49,9 +49,11 @@ class LearnerActor:
         self.learner.close()
 
     def status(self) -> dict:
-        """Counters, the last logged metrics and `weights`: [version, ObjectRef of the acting
-        weights, the update count they were published at] (0, None, 0 before the first)."""
+        """Counters, the last logged metrics, `records` (every train record logged since the
+        last call) and `weights`: [version, ObjectRef of the acting weights, the update count
+        they were published at] (0, None, 0 before the first)."""
         return {**self.learner.counters, "last_metrics": self.learner.last_metrics,
+                "records": self.learner.take_records(),
                 "weights": list(self._latest)}
 
     def task_boundary(self, phase: int) -> None:
