@@ -40,6 +40,19 @@ ROOT = Path(__file__).resolve().parents[1]
 TASK, OBS_MODE = "MiniGrid-DoorKey-5x5-v0", "symbolic"
 
 
+def padded(pieces: list[dict], length: int) -> dict[str, torch.Tensor]:
+    """Unrolls as one batch [B, length, ...], zero-padded at the end, with `valid`, as the
+    replay server pads them."""
+    batch = {}
+    for key, first in pieces[0].items():
+        rows = np.zeros((len(pieces), length, *first.shape[1:]), first.dtype)
+        for i, piece in enumerate(pieces):
+            rows[i, :len(piece[key])] = piece[key]
+        batch[key] = torch.as_tensor(rows)
+    batch["valid"] = torch.as_tensor(np.arange(length) < np.array([[len(p["is_first"])] for p in pieces]))
+    return batch
+
+
 def unroll_batches(agent: ImpalaAgent, count: int, seed: int = 0) -> list[dict[str, torch.Tensor]]:
     """`count` batches of the agent's batch shape from real DoorKey unrolls of its own policy."""
     config, envs = agent.config, 8
@@ -56,11 +69,7 @@ def unroll_batches(agent: ImpalaAgent, count: int, seed: int = 0) -> list[dict[s
             steps[i] = env.reset() if steps[i]["is_last"] else env.step(int(action[i].argmax()))
     out = []
     for b in range(count):
-        rows = pieces[b * config.batch_size:(b + 1) * config.batch_size]
-        batch = {k: torch.as_tensor(np.stack([np.concatenate(
-            [r[k], np.zeros((length - len(r[k]), *r[k].shape[1:]), r[k].dtype)]) for r in rows]))
-            for k in rows[0]}
-        batch["valid"] = torch.as_tensor(np.arange(length) < np.array([[len(r["is_first"])] for r in rows]))
+        batch = padded(pieces[b * config.batch_size:(b + 1) * config.batch_size], length)
         if config.impala.replay_fraction:
             replayed = round(config.batch_size * config.impala.replay_fraction)
             batch["source"] = torch.tensor([0] * (config.batch_size - replayed) + [1] * replayed)

@@ -7,22 +7,11 @@ import torch
 
 from actors.envs import make_env
 from actors.unrolls import Unrolls
+from learner.bench_impala import padded
 from learner.config import load
 from learner.impala import ImpalaAgent
 
 TASK = "MiniGrid-Empty-5x5-v0"
-
-
-def padded(pieces: list[dict], length: int) -> dict[str, torch.Tensor]:
-    """Pieces as one batch [B, length, ...], zero-padded at the end, with `valid`."""
-    batch = {}
-    for key, first in pieces[0].items():
-        rows = np.zeros((len(pieces), length, *first.shape[1:]), first.dtype)
-        for i, piece in enumerate(pieces):
-            rows[i, :len(piece[key])] = piece[key]
-        batch[key] = torch.as_tensor(rows)
-    batch["valid"] = torch.as_tensor(np.arange(length) < np.array([[len(p["is_first"])] for p in pieces]))
-    return batch
 
 
 class Collector:
