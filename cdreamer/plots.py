@@ -70,41 +70,59 @@ def _average_curve(run: RunCurves) -> tuple[np.ndarray, np.ndarray]:
     return steps, np.array([np.mean([value_at(run.curves[t], s) for t in run.tasks]) for s in steps])
 
 
+def _by_schedule(groups: dict[str, list[RunCurves]]) -> list[dict[str, list[RunCurves]]]:
+    """The methods grouped by their runs' phases, so that runs of another length (`-xK`
+    budgets) get a panel of their own instead of squeezing the others into a corner."""
+    out = {}
+    for method, runs in groups.items():
+        out.setdefault(tuple(runs[0].phases), {})[method] = runs
+    return list(out.values())
+
+
 def average_curves(groups: dict[str, list[RunCurves]], path: Path, ylabel: str) -> Path:
     """The average over tasks per run, then median and IQR over runs (every task is evaluated at
-    the same points, so the average is defined at each); the first method's phases shaded."""
-    fig, ax = plt.subplots(figsize=(6.5, 3.8))
-    first = next(iter(groups.values()))[0]
-    _shade_phases(ax, first, _task_colors(first.tasks), names=True)
-    for i, (method, runs) in enumerate(groups.items()):
-        _band(ax, curve_band([_average_curve(run) for run in runs]), f"C{i}",
-              label=f"{method} (n={len(runs)})")
-    _steps_axis(ax)
-    ax.set_ylabel(f"mean {ylabel} over tasks")
-    ax.set_title(f"average {ylabel} over tasks (median, IQR over runs)", fontsize=10, pad=14)
-    ax.legend(fontsize=7)
+    the same points, so the average is defined at each); a panel per schedule, its phases
+    shaded."""
+    color = {method: f"C{i}" for i, method in enumerate(groups)}
+    schedules = _by_schedule(groups)
+    fig, axes = plt.subplots(1, len(schedules), figsize=(6.5 * len(schedules), 3.8),
+                             squeeze=False, sharey=True)
+    for ax, schedule in zip(axes[0], schedules, strict=True):
+        first = next(iter(schedule.values()))[0]
+        _shade_phases(ax, first, _task_colors(first.tasks), names=True)
+        for method, runs in schedule.items():
+            _band(ax, curve_band([_average_curve(run) for run in runs]), color[method],
+                  label=f"{method} (n={len(runs)})")
+        _steps_axis(ax)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel(f"mean {ylabel} over tasks")
+    fig.suptitle(f"average {ylabel} over tasks (median, IQR over runs)", fontsize=10)
     return _save(fig, path)
 
 
 def seed_curves(groups: dict[str, list[RunCurves]], path: Path, ylabel: str) -> Path:
     """Every run's own curve, thin, one colour per method: a panel per task and one for the
-    average over tasks."""
+    average over tasks, a row per schedule (as in `average_curves`)."""
+    color = {method: f"C{i}" for i, method in enumerate(groups)}
     tasks = list(dict.fromkeys(t for runs in groups.values() for t in runs[0].tasks))
     panels = [*tasks, "average"]
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels), 3.2), squeeze=False,
+    schedules = _by_schedule(groups)
+    fig, axes = plt.subplots(len(schedules), len(panels),
+                             figsize=(3.4 * len(panels), 3.2 * len(schedules)), squeeze=False,
                              sharey=True)
-    for i, (method, runs) in enumerate(groups.items()):
-        for j, run in enumerate(runs):
-            label = f"{method} ({len(runs)} seeds)" if j == 0 else None
-            for ax, panel in zip(axes[0], panels, strict=True):
-                curve = _average_curve(run) if panel == "average" else run.curves.get(panel)
-                if curve is not None:
-                    ax.plot(*curve, color=f"C{i}", lw=0.8, alpha=0.7, label=label)
-    for ax, panel in zip(axes[0], panels, strict=True):
-        ax.set_title(short_name(panel), fontsize=9)
-        _steps_axis(ax)
-    axes[0][0].set_ylabel(ylabel)
-    axes[0][-1].legend(fontsize=7)
+    for row, schedule in zip(axes, schedules, strict=True):
+        for method, runs in schedule.items():
+            for j, run in enumerate(runs):
+                label = f"{method} ({len(runs)} seeds)" if j == 0 else None
+                for ax, panel in zip(row, panels, strict=True):
+                    curve = _average_curve(run) if panel == "average" else run.curves.get(panel)
+                    if curve is not None:
+                        ax.plot(*curve, color=color[method], lw=0.8, alpha=0.7, label=label)
+        for ax, panel in zip(row, panels, strict=True):
+            ax.set_title(short_name(panel), fontsize=9)
+            _steps_axis(ax)
+        row[0].set_ylabel(ylabel)
+        row[-1].legend(fontsize=7)
     fig.suptitle(f"{ylabel} of each run", fontsize=10)
     return _save(fig, path)
 

@@ -1,6 +1,7 @@
 """`cdreamer report RUN_DIR... [--refs REF_DIR...] --out DIR`: continual-RL metrics of many runs.
 
-Runs are grouped by the `method` of their run record; single-task reference runs (`--refs`,
+Runs are grouped by the `method` of their run record (`--against METHOD`: that method is
+compared with each other one, not every pair with every other); single-task reference runs (`--refs`,
 one task each) are matched to tasks by name for forward transfer. A run dir holds its
 `metrics.jsonl`, or `metrics.jsonl.gz` as archived under docs/results/EXP/runs. Writes
 `report.md`, `report.html`, PNGs beside them and `metrics.json` (every number in the tables and
@@ -32,6 +33,10 @@ PER_TASK_METRICS = {"own_phase_best": "best in own phase", "final": "final",
 COMPARED_METRICS = ("average_performance", "forgetting")
 
 
+class UnknownMethod(ValueError):
+    """`against` names a method none of the usable runs has."""
+
+
 def load_runs(run_dirs: list[Path], performance: str) -> tuple[list[tuple[Path, RunCurves]], list[dict]]:
     loaded, skipped = [], []
     for run_dir in run_dirs:
@@ -56,8 +61,10 @@ def run_settings(run_dir: Path) -> dict | None:
 
 
 def build(run_dirs: list[Path], ref_dirs: list[Path] = (), performance: str = "success",
-          reps: int = 1000, seed: int = 0) -> tuple[dict, dict[str, list[RunCurves]]]:
-    """(metrics.json content, runs grouped by method) of the given run dirs."""
+          reps: int = 1000, seed: int = 0, against: str | None = None
+          ) -> tuple[dict, dict[str, list[RunCurves]]]:
+    """(metrics.json content, runs grouped by method) of the given run dirs; with `against`,
+    the permutation tests compare that method with each other one, not every pair."""
     runs, skipped = load_runs(run_dirs, performance)
     refs_loaded, ref_skipped = load_runs(ref_dirs, performance)
     refs = defaultdict(list)
@@ -99,6 +106,9 @@ def build(run_dirs: list[Path], ref_dirs: list[Path] = (), performance: str = "s
         per_run[run.method].append({"run_dir": str(run_dir), **metrics})
         if config is not None:  # the reference: the first run of the method the report takes
             configs.setdefault(run.method, (run_dir, config))
+    if against is not None and against not in per_run:
+        raise UnknownMethod(f"against: no usable run of method {against!r} (methods: "
+                         f"{', '.join(sorted(per_run)) or 'none'})")
     methods = {}
     for method, rows in per_run.items():
         summary = {m: summarize([r[m] for r in rows], reps, seed)
@@ -109,18 +119,20 @@ def build(run_dirs: list[Path], ref_dirs: list[Path] = (), performance: str = "s
         methods[method] = {"tasks": tasks, "runs": rows, "summary": summary, "per_task": per_task}
     report = {"performance": performance, "bootstrap": {"reps": reps, "seed": seed},
               "forward_transfer_denominators": DENOMINATORS, "methods": methods,
-              "comparisons": comparisons(methods),
+              "comparisons": comparisons(methods, against),
               "references": {task: len(r) for task, r in refs.items()},
               "skipped": skipped + [{**s, "reference": True} for s in ref_skipped]}
     return report, dict(groups)
 
 
-def comparisons(methods: dict) -> list[dict]:
-    """Every pair of methods on the same tasks, on each of COMPARED_METRICS: the difference of
-    their means and the one-sided permutation test in each direction."""
+def comparisons(methods: dict, against: str | None = None) -> list[dict]:
+    """Every pair of methods on the same tasks (or `against` and each other one, as A), on each
+    of COMPARED_METRICS: the difference of their means and the one-sided permutation test in
+    each direction."""
+    pairs = (itertools.combinations(methods.items(), 2) if against is None else
+             [((against, methods[against]), (b, mb)) for b, mb in methods.items() if b != against])
     out = []
-    for metric, ((a, ma), (b, mb)) in itertools.product(
-            COMPARED_METRICS, itertools.combinations(methods.items(), 2)):
+    for metric, ((a, ma), (b, mb)) in itertools.product(COMPARED_METRICS, list(pairs)):
         if ma["tasks"] == mb["tasks"]:
             x, y = ([r[metric] for r in m["runs"]] for m in (ma, mb))
             sa, sb = ma["summary"][metric], mb["summary"][metric]
@@ -278,7 +290,7 @@ def image_plan(report: dict, groups: dict[str, list[RunCurves]], out: Path
     for i, (method, runs) in enumerate(groups.items()):
         plan[method].append((out / f"curves_{i}.png",
                              lambda path, runs=runs: plots.task_curves(runs, path, ylabel)))
-        if any(run.replay for run in runs):
+        if any(stored for run in runs for _, stored in run.replay):  # IMPALA keeps no episodes
             plan[method].append((out / f"replay_{i}.png",
                                  lambda path, runs=runs: plots.replay_composition(runs, path)))
     if groups:
@@ -327,10 +339,16 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--performance", default="success", choices=PERFORMANCE)
     p.add_argument("--reps", type=int, default=1000, help="bootstrap resamples")
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    p.add_argument("--against", metavar="METHOD",
+                   help="compare this method with each other one (default: every pair)")
     args = p.parse_args(argv)
     if args.reps < 1:
         p.error("--reps: must be positive")
-    report, groups = build(args.run_dirs, args.refs, args.performance, args.reps, args.seed)
+    try:
+        report, groups = build(args.run_dirs, args.refs, args.performance, args.reps, args.seed,
+                               args.against)
+    except UnknownMethod as e:
+        sys.exit(f"cdreamer report: --{e}; nothing written")
     for s in report["skipped"]:
         print(f"skipped {s['run_dir']}: {s['reason']}", file=sys.stderr)
     if not groups:

@@ -3,13 +3,16 @@ them is typed by hand.
 
 A doc marks each block of tables:
 
-    <!-- results: NAME --runs DIR [--performance return] [--reps N] [--seed S] -->
+    <!-- results: NAME --runs DIR [--methods M,M...] [--against M] [--performance return]
+                  [--reps N] [--seed S] -->
     (written by this script)
     <!-- /results -->
 
 DIR, relative to the doc, holds runs as `--archive` writes them: METHOD/seedK/metrics.jsonl.gz,
 and single-task/TASK/seedK/metrics.jsonl.gz for forward transfer's references. A block gets
-`cdreamer report`'s tables of those runs; a run the report would skip is an error.
+`cdreamer report`'s tables of those runs (`--methods`: of those methods only; `--against`:
+permutation tests of that method against each other one); a run the report would skip is an
+error.
 
     python scripts/results_tables.py [DOC...]          rewrite the blocks (default: README.md
                                                        and docs/results/README.md)
@@ -61,6 +64,8 @@ def block_parser() -> argparse.ArgumentParser:
     p.add_argument("--performance", default="success", choices=PERFORMANCE)
     p.add_argument("--reps", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--methods", type=lambda v: v.split(","))
+    p.add_argument("--against")
     return p
 
 
@@ -84,10 +89,18 @@ def run_dirs(root: Path) -> tuple[list[Path], list[Path]]:
 
 
 def block_tables(marker: argparse.Namespace, doc_dir: Path) -> str:
-    runs, refs = run_dirs(doc_dir / marker.runs)
+    root = doc_dir / marker.runs
+    runs, refs = run_dirs(root)
+    if marker.methods is not None:
+        runs = [d for d in runs if d.relative_to(root).parts[0] in marker.methods]
     if not runs:
-        raise BlockError(f"results block {marker.name}: no runs under {doc_dir / marker.runs}")
-    built, _ = report.build(runs, refs, marker.performance, marker.reps, marker.seed)
+        raise BlockError(f"results block {marker.name}: no runs under {root}"
+                         + (f" of methods {','.join(marker.methods)}" if marker.methods else ""))
+    try:
+        built, _ = report.build(runs, refs, marker.performance, marker.reps, marker.seed,
+                                marker.against)
+    except report.UnknownMethod as e:
+        raise BlockError(f"results block {marker.name}: --{e}") from None
     if built["skipped"]:
         reasons = "; ".join(f"{s['run_dir']}: {s['reason']}" for s in built["skipped"])
         raise BlockError(f"results block {marker.name}: the report skips {reasons}")

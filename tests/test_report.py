@@ -312,3 +312,38 @@ def test_a_report_with_no_usable_run_fails_and_writes_nothing(tmp_path, capsys):
     assert exit_.value.code not in (0, None) and "none of the 2 run dirs" in str(exit_.value.code)
     assert not (tmp_path / "report").exists()
     assert "skipped" in capsys.readouterr().err
+
+
+def test_against_compares_one_method_with_each_other_and_an_unknown_one_writes_nothing(tmp_path):
+    runs = [write_run(tmp_path / f"{method}-{seed}", log(RUN, method=method, seed=seed))
+            for method in ("a", "b", "c") for seed in range(2)]
+    every, _ = build(runs, reps=50)
+    assert {(c["a"], c["b"]) for c in every["comparisons"]} == {("a", "b"), ("a", "c"), ("b", "c")}
+    against, _ = build(runs, reps=50, against="c")
+    assert {(c["a"], c["b"]) for c in against["comparisons"]} == {("c", "a"), ("c", "b")}
+    assert len(against["comparisons"]) == 2 * 2  # both compared metrics
+    with pytest.raises(SystemExit) as exit_:
+        main([*map(str, runs), "--against", "d", "--out", str(tmp_path / "report")])
+    assert "--against: no usable run of method 'd' (methods: a, b, c)" in str(exit_.value.code)
+    assert not (tmp_path / "report").exists()
+
+
+def _png_width(path) -> int:
+    return int.from_bytes(path.read_bytes()[16:20], "big")
+
+
+def test_a_method_that_stores_no_episodes_has_no_buffer_plot_and_a_longer_budget_its_own_panel(tmp_path):
+    empty = [{**r, "steps_by_task": {}} if r["kind"] == "replay" else r
+             for r in log(RUN, method="impala")]  # IMPALA's runs: replay records, no episodes
+    longer = log(RUN, steps=(1000, 1000), every=500, method="impala-x10")
+    runs = [write_run(tmp_path / "dreamer", log(RUN, method="dreamer")),
+            write_run(tmp_path / "impala", empty)]
+    main([*map(str, runs), "--out", str(tmp_path / "one"), "--reps", "20"])
+    assert sorted(p.name for p in (tmp_path / "one").glob("replay_*.png")) == ["replay_0.png"]
+    runs.append(write_run(tmp_path / "impala-x10", longer))
+    main([*map(str, runs), "--out", str(tmp_path / "two"), "--reps", "20"])
+    for name in ("average.png", "seeds.png"):
+        one, two = _png_width(tmp_path / "one" / name), _png_width(tmp_path / "two" / name)
+        assert (two > 1.5 * one) if name == "average.png" else (abs(two - one) < 0.1 * one), name
+    seeds_height = lambda d: int.from_bytes((d / "seeds.png").read_bytes()[20:24], "big")
+    assert seeds_height(tmp_path / "two") > 1.5 * seeds_height(tmp_path / "one")  # a row per budget

@@ -124,6 +124,25 @@ def test_a_block_with_a_run_the_report_skips_or_a_bad_marker_fails(experiment, c
     assert "results block" in capsys.readouterr().err
 
 
+def test_a_block_of_some_methods_shows_only_theirs_and_names_a_method_it_lacks(experiment, capsys):
+    doc, _ = experiment
+    doc.write_text("<!-- results: exp --runs exp/runs --methods reservoir --reps 50 -->\n"
+                   "<!-- /results -->\n")
+    assert results_tables.main([str(doc)]) == 0
+    text = doc.read_text()
+    assert "| reservoir | average performance | 2 |" in text and "| fifo |" not in text
+    assert "permutation" not in text  # one method: nothing to compare
+    doc.write_text("<!-- results: exp --runs exp/runs --methods fifo,reservoir --against reservoir "
+                   "--reps 50 -->\n<!-- /results -->\n")
+    assert results_tables.main([str(doc)]) == 0
+    assert "| average performance | reservoir vs fifo |" in doc.read_text()
+    for marker, message in (("--methods dqn", "no runs under"),
+                            ("--methods fifo --against reservoir", "no usable run of method 'reservoir'")):
+        doc.write_text(f"<!-- results: exp --runs exp/runs {marker} -->\n<!-- /results -->\n")
+        assert results_tables.main([str(doc)]) == 1
+        assert message in capsys.readouterr().err, marker
+
+
 def test_an_experiments_report_is_rewritten_from_its_runs_and_a_stale_one_fails_the_check(
         experiment, tmp_path, capsys):
     doc, _ = experiment
