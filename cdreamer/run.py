@@ -79,6 +79,9 @@ def check(config: Config) -> TaskSchedule:
     if config.device.startswith("cuda") and not config.run.learner_gpus:
         raise ValueError(f"device: {config.device} needs run.learner_gpus > 0, or Ray places "
                          "the learner where it sees no GPU")
+    if config.replay.sampling == "uncertainty" and config.algo in IMPALA_ALGOS:
+        raise ValueError(f"replay.sampling: uncertainty needs Plan2Explore's scores, which "
+                         f"{config.algo} has not (it has no world model)")
     if config.replay.sampling == "uncertainty" and not config.plan2explore.enabled:
         raise ValueError("replay.sampling: uncertainty needs Plan2Explore's scores "
                          "(add the p2e preset or plan2explore.enabled=true)")

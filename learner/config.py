@@ -115,8 +115,14 @@ def load(presets: Iterable[str] = (), overrides: Iterable[str] = (),
          path: Path = PRESETS) -> Config:
     table = yaml.safe_load(path.read_text())
     data = table["defaults"]
+    method = None  # the preset that chose an IMPALA algo: a later task preset would undo it
     for name in presets:
         _apply(data, table, name)
+        if data["algo"] in IMPALA_ALGOS:
+            method = name
+        elif method is not None:
+            raise ValueError(f"preset {name!r}: sets algo {data['algo']} after preset {method!r} "
+                             f"chose its own; put the method preset last (--preset {name} {method})")
     for text in overrides:
         _merge(data, parse_override(text), "")
     return validate(Config(data))
@@ -215,30 +221,31 @@ def _finite(value) -> bool:
 
 
 def validate(config: Config) -> Config:
-    checks = {
-        "seed": config.seed >= 0,
-        "device": re.fullmatch(r"cpu|cuda(:\d+)?", config.device) is not None,
-        "batch_length": config.batch_length > 1,
-        "model.unimix": 0 <= config.model.unimix < 1,
-        "model.weight_decay": 0 <= config.model.weight_decay < 1,
-        "world_model.kl_balance": 0 <= config.world_model.kl_balance <= 1,
-        "behavior.discount": 0 < config.behavior.discount <= 1,
-        "behavior.lam": 0 <= config.behavior.lam <= 1,
-        "behavior.slow_critic_mix": 0 < config.behavior.slow_critic_mix <= 1,
-        "behavior.horizon": config.behavior.horizon >= (1 if config.behavior.returns == "next" else 2),
-        "plan2explore.ensemble": config.plan2explore.ensemble > 1,
-        "plan2explore.separate_policies": config.plan2explore.enabled
-        or not config.plan2explore.separate_policies,
-        "run.tasks": len(config.run.tasks) > 0 and all(isinstance(t, str) for t in config.run.tasks),
-        "run.steps_per_task": all(isinstance(s, int) and s > 0 for s in config.run.steps_per_task),
-        "impala.replay_fraction": 0 <= config.impala.replay_fraction < 1,
-        "impala.discount": 0 < config.impala.discount <= 1,
-        "impala.rms_alpha": 0 < config.impala.rms_alpha < 1,
-        **{key: _get(config, key) in choices for key, choices in CHOICES.items()},
-        **{key: _finite(_get(config, key)) and _get(config, key) > 0 for key in POSITIVE},
-        **{key: _finite(_get(config, key)) and _get(config, key) >= 0 for key in NON_NEGATIVE},
-    }
-    for key, ok in checks.items():
+    # A list, not a dict: a key checked twice (rms_alpha: positive, and below 1) gets both.
+    checks = [
+        ("seed", config.seed >= 0),
+        ("device", re.fullmatch(r"cpu|cuda(:\d+)?", config.device) is not None),
+        ("batch_length", config.batch_length > 1),
+        ("model.unimix", 0 <= config.model.unimix < 1),
+        ("model.weight_decay", 0 <= config.model.weight_decay < 1),
+        ("world_model.kl_balance", 0 <= config.world_model.kl_balance <= 1),
+        ("behavior.discount", 0 < config.behavior.discount <= 1),
+        ("behavior.lam", 0 <= config.behavior.lam <= 1),
+        ("behavior.slow_critic_mix", 0 < config.behavior.slow_critic_mix <= 1),
+        ("behavior.horizon", config.behavior.horizon >= (1 if config.behavior.returns == "next" else 2)),
+        ("plan2explore.ensemble", config.plan2explore.ensemble > 1),
+        ("plan2explore.separate_policies", config.plan2explore.enabled
+         or not config.plan2explore.separate_policies),
+        ("run.tasks", len(config.run.tasks) > 0 and all(isinstance(t, str) for t in config.run.tasks)),
+        ("run.steps_per_task", all(isinstance(s, int) and s > 0 for s in config.run.steps_per_task)),
+        ("impala.replay_fraction", 0 <= config.impala.replay_fraction < 1),
+        ("impala.discount", 0 < config.impala.discount <= 1),
+        ("impala.rms_alpha", 0 < config.impala.rms_alpha < 1),
+        *((key, _get(config, key) in choices) for key, choices in CHOICES.items()),
+        *((key, _finite(_get(config, key)) and _get(config, key) > 0) for key in POSITIVE),
+        *((key, _finite(_get(config, key)) and _get(config, key) >= 0) for key in NON_NEGATIVE),
+    ]
+    for key, ok in checks:
         if not ok:
             choices = f"; choose from {list(CHOICES[key])}" if key in CHOICES else WHY.get(key, "")
             raise ValueError(f"{key}: invalid value {_get(config, key)!r}{choices}")
@@ -272,10 +279,17 @@ def _check_impala(config: Config) -> None:
     if config.replay.prefill:
         raise ValueError(f"replay.prefill: {config.algo} learns from the first unrolls on (it "
                          f"acts with its own policy from the start), got {config.replay.prefill}")
-    # Unconsumed unrolls: at most the workers' lead, one chunk per env and the open unrolls.
-    held = run.max_lead + run.actors * run.envs_per_actor * (run.chunk_steps + config.batch_length + 1)
+    # Unconsumed transitions: at most the workers' lead, one chunk per env and the open
+    # unrolls. The queue counts steps, one more than transitions per unroll, and an unroll may
+    # hold a single transition (an episode's last): twice the transitions bounds the steps.
+    held = 2 * (run.max_lead + run.actors * run.envs_per_actor * (run.chunk_steps + config.batch_length))
     if cfg.queue_steps < held:
         raise ValueError(f"impala.queue_steps: {cfg.queue_steps} cannot hold the {held} steps the "
-                         "workers may put in the queue ahead of the learner (run.max_lead + "
-                         "actors x envs_per_actor x (chunk_steps + batch_length + 1)); "
-                         "the queue would drop unrolls")
+                         "workers may put in the queue ahead of the learner (2 x (run.max_lead + "
+                         "actors x envs_per_actor x (chunk_steps + batch_length)): an unroll holds "
+                         "one step more than its transitions, and may hold one); the queue would "
+                         "drop unrolls")
+    if config.precision != "float32":
+        raise ValueError(f"precision: {config.algo} trains in float32 (V-trace's importance "
+                         f"ratios and targets in {config.precision} would differ), got "
+                         f"{config.precision}")

@@ -125,7 +125,9 @@ class ImpalaAgent(nn.Module):
         metrics = {"pg_loss": pg, "baseline_loss": baseline, "entropy": -entropy / steps,
                    "value": (values[:, :-1] * exists).sum() / steps,
                    "vtrace_target": (vs * exists).sum() / steps,
-                   "importance_ratio": (torch.exp(target_logp - behaviour_logp) * exists).sum() / steps}
+                   # where: a padded step's "action" may be one the behaviour never took (inf x 0)
+                   "importance_ratio": torch.where(exists.bool(), torch.exp(target_logp - behaviour_logp),
+                                                   0).sum() / steps}
         if "source" in batch:  # CLEAR: cloning towards what acted, on the replayed rows' steps
             replayed = valid & (batch["source"] == 1)[:, None]
             policy_cloning = policy_cloning_loss(batch["behaviour_logits"].float(), logits, replayed)

@@ -87,7 +87,11 @@ def test_on_its_own_unrolls_the_learner_is_on_policy_and_masks_padding():
     noisy["reward"][pad] = 1e3
     noisy["behaviour_logits"][pad] = 50.0
     noisy["is_first"][pad] = False
-    assert again.update(noisy) == pytest.approx(metrics)
+    # a padded step's action reads as action 0; at an unroll's last real step, the behaviour's
+    # logits feed no transition (IMPALA clones none), even where they make action 0 impossible
+    last = noisy["valid"].sum(1) - 1
+    noisy["behaviour_logits"][torch.arange(len(last)), last, 0] = -100.0
+    assert again.update(noisy) == pytest.approx(metrics)  # finite: no inf x 0 in the metrics
 
 
 def test_cloning_terms_appear_only_with_replayed_rows_and_are_zero_on_policy():

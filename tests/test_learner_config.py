@@ -50,6 +50,11 @@ def test_presets_apply_left_to_right_and_overrides_last():
     (["clear"], ["impala.replay_fraction=0.3"], "impala.replay_fraction: 0.3 must split"),
     (["impala"], ["l2.enabled=true"], "l2.enabled: the Dreamer learner's; impala has none"),
     (["impala"], ["impala.queue_steps=1000"], "impala.queue_steps: 1000 cannot hold"),
+    # 1368 holds max_lead + the chunks in transitions, not the steps of short unrolls
+    (["minigrid3-cpu", "impala"], ["impala.queue_steps=1368"], "impala.queue_steps: 1368 cannot hold the 2720"),
+    (["clear"], ["impala.rms_alpha=1"], "impala.rms_alpha: invalid value 1"),  # checked twice: both hold
+    (["clear"], ["precision=bf16"], "precision: clear trains in float32"),
+    (["clear", "minigrid3-cpu"], [], "preset 'minigrid3-cpu': sets algo dreamerv3 after preset 'clear'"),
 ])
 def test_bad_settings_name_the_key(presets, overrides, message):
     with pytest.raises(ValueError, match=message):

@@ -253,6 +253,8 @@ def test_bad_config_and_unreachable_replay_server_are_one_clear_message(tmp_path
         (["--set", "run.tasks=[MiniGrid-Nope-v0]", "run.steps_per_task=[1000]"],
          "run.tasks: 'MiniGrid-Nope-v0' cannot be made"),
         (["--set", "replay.sampling=uncertainty"], "replay.sampling: uncertainty needs"),
+        (["--preset", "minigrid3-cpu", "clear", "--set", "replay.sampling=uncertainty"],
+         "Plan2Explore's scores, which clear has not"),
         (["--set", "device=cuda"], "device: cuda needs run.learner_gpus > 0"),
         (["--log-level", "loud"], "--log-level"),
         (["--replay-address", "127.0.0.1:9"], "replay server at 127.0.0.1:9 unreachable"),
