@@ -144,6 +144,11 @@ def comparisons(methods: dict, against: str | None = None) -> list[dict]:
     return out
 
 
+def _p(p: float) -> str:
+    """Two decimals, or the first significant digits below 0.01 (1/252 is not 0.00)."""
+    return f"{p:.2f}" if p >= 0.01 else f"{p:.2g}"
+
+
 def _count(n: int, noun: str) -> str:
     return f"{n} {noun}{'' if n == 1 else 's'}"
 
@@ -224,7 +229,7 @@ def per_run_tables(methods: dict) -> list[tuple]:
 
 def comparison_table(comparisons: list[dict]) -> list[tuple]:
     rows = [[plots.METRIC_LABELS[c["metric"]], f"{c['a']} vs {c['b']}", _number(c["difference"]),
-             _number(c["p_a_greater"]), _number(c["p_b_greater"]), str(c["n_a"]), str(c["n_b"]),
+             _p(c["p_a_greater"]), _p(c["p_b_greater"]), str(c["n_a"]), str(c["n_b"]),
              f"{c['splits']} {'(all)' if c['exact'] else 'random'}"] for c in comparisons]
     return [("p", "One-sided permutation tests of the difference of means: p (A > B) is the share "
                   "of the ways to split both methods' runs into groups of their sizes whose "

@@ -347,3 +347,8 @@ def test_a_method_that_stores_no_episodes_has_no_buffer_plot_and_a_longer_budget
         assert (two > 1.5 * one) if name == "average.png" else (abs(two - one) < 0.1 * one), name
     seeds_height = lambda d: int.from_bytes((d / "seeds.png").read_bytes()[20:24], "big")
     assert seeds_height(tmp_path / "two") > 1.5 * seeds_height(tmp_path / "one")  # a row per budget
+
+
+def test_a_small_p_keeps_its_significant_digits():
+    from cdreamer.report import _p
+    assert [_p(p) for p in (1.0, 0.05, 0.01, 1 / 252, 1e-5)] == ["1.00", "0.05", "0.01", "0.004", "1e-05"]
