@@ -1,6 +1,7 @@
 """`python -m learner.bench [--preset tiny|XS|S|minigrid3|minihack4|minihack8]
 [--algo dreamerv2|dreamerv3] [--obs pixels|symbolic] [--length T] [--runs naive,full,p2e]
-[--device cpu|cuda] [--threads N] [--updates N] [--out PATH] [--profile]`.
+[--device cpu|cuda] [--threads N] [--updates N] [--sheeprl-python PATH] [--out PATH]
+[--profile]`.
 
 Seconds per `Agent.update` step (world model + actor-critic), with and without Plan2Explore,
 on random batches of 16 x 64 made once up front, 2 threads, CPU, fixed seeds; median and IQR
@@ -11,6 +12,12 @@ one Adam step). Each configuration lives in a fresh worker process; the workers 
 update each per round, so load bursts hit them alike, and ratios are medians of per-round ones.
 Peak memory is each worker's own RSS high-water mark (getrusage); tracemalloc would miss it,
 as tensors come from torch's C++ allocator. `rss_base_mb`: the mark before the model is built.
+XS/dreamerv3/pixels on the CPU is also timed against sheeprl's DreamerV3 XS gradient step, run
+by this bench in the same round-robin: a "sheeprl" worker, `learner/bench_sheeprl.py` (sheeprl's
+own agent, configs and `train`; its docstring says what one step includes), started with the
+interpreter of a venv that has sheeprl (`--sheeprl-python`; by default `.venv-sheeprl/bin/python`
+when it exists: deploy/sheeprl-constraints.txt says how to make it). `full_over_sheeprl` is the
+median of the per-round ratios; without that interpreter the bench says so and gives no ratio.
 The paper presets (minigrid3, minihack4, minihack8) are timed as the paper ran them:
 DreamerV2 sizes, 16 x 50, their own action count; `--runs full` skips the slow reference.
 `--device cuda` times on the GPU (synchronised after each update; deploy/gpu_measure.sh).
@@ -45,7 +52,8 @@ BATCH, SEED = 16, 0
 OBS = {"pixels": ((64, 64, 3), 256), "symbolic": ((7, 7, 3), 11)}  # shape, values < high
 PAPER_ACTIONS = {"minigrid3": 7, "minihack4": 8, "minihack8": 8}  # other presets: 7
 RUNS = ("naive", "full", "p2e")
-SHEEPRL_XS_PIXELS_S = 7.5  # sheeprl 0.8.4, DreamerV3 XS, 64x64 pixels, 16 x 64, these 2 cores
+SHEEPRL_PYTHON = ROOT / ".venv-sheeprl/bin/python"  # the default --sheeprl-python, if it exists
+SHEEPRL_WORKER = ROOT / "learner/bench_sheeprl.py"
 
 
 def make_batch(obs: str, gen: torch.Generator, length: int, actions: int
@@ -168,21 +176,50 @@ def profile(args) -> None:
     pstats.Stats(calls).sort_stats("cumulative").print_stats(r"learner/(?!bench)", 15)
 
 
+def sheeprl_comparable(args) -> bool:
+    """Whether this configuration is the one sheeprl's XS DreamerV3 worker times."""
+    return ((args.preset, args.algo, args.obs, args.device) == ("XS", "dreamerv3", "pixels", "cpu")
+            and "full" in args.runs)
+
+
+def sheeprl_version(python: str) -> str | None:
+    """sheeprl's version in the venv of that interpreter; None if it has none."""
+    done = subprocess.run([python, "-c", "from importlib.metadata import version; "
+                           "print(version('sheeprl'))"], capture_output=True, text=True,
+                          timeout=120)
+    return done.stdout.strip() if done.returncode == 0 else None
+
+
+def worker_command(args, run: str) -> list[str]:
+    if run == "sheeprl":  # -P: learner/ (the script's folder) is not put on its sys.path
+        return [args.sheeprl_python, "-P", str(SHEEPRL_WORKER), "--threads", str(args.threads),
+                "--actions", str(args.actions), "--batch", str(BATCH),
+                "--length", str(args.length)]
+    return [sys.executable, "-m", "learner.bench", "--preset", args.preset, "--algo", args.algo,
+            "--obs", args.obs, "--length", str(args.length), "--device", args.device,
+            "--threads", str(args.threads), "--worker", run]
+
+
+def read_line(run: str, proc: subprocess.Popen) -> dict:
+    line = proc.stdout.readline()
+    if not line:
+        raise SystemExit(f"bench: the {run} worker exited (status {proc.wait()}) before answering;"
+                         " its error is above")
+    return json.loads(line)
+
+
 def bench(args) -> dict:
     """Round-robin over one worker process per configuration, one update at a time, so that
     the machine's bursts of load hit every configuration alike; ratios are per round."""
-    common = ["--preset", args.preset, "--algo", args.algo, "--obs", args.obs,
-              "--length", str(args.length), "--device", args.device,
-              "--threads", str(args.threads)]
-    procs = {run: subprocess.Popen([sys.executable, "-m", "learner.bench", *common,
-                                    "--worker", run], cwd=ROOT, text=True,
+    runs_here = args.runs + (["sheeprl"] if args.sheeprl else [])
+    procs = {run: subprocess.Popen(worker_command(args, run), cwd=ROOT, text=True,
                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE)
-             for run in args.runs}
-    runs = {run: {**json.loads(p.stdout.readline()), "times_s": []} for run, p in procs.items()}
+             for run in runs_here}
+    runs = {run: {**read_line(run, p), "times_s": []} for run, p in procs.items()}
     for i in range(args.warmup + args.updates):
         for run, p in procs.items():
             print(i, file=p.stdin, flush=True)
-            out = json.loads(p.stdout.readline())
+            out = read_line(run, p)
             runs[run].update({k: v for k, v in out.items() if k != "s"})
             if i >= args.warmup:
                 runs[run]["times_s"].append(out["s"])
@@ -193,9 +230,10 @@ def bench(args) -> dict:
     for r in runs.values():
         q1, r["median_s"], q3 = statistics.quantiles(r["times_s"], n=4, method="inclusive")
         r["iqr_s"] = q3 - q1
-    ratios = {f"{run}_over_naive": statistics.median(
-        a / b for a, b in zip(runs[run]["times_s"], runs["naive"]["times_s"]))
-        for run in ("full", "p2e") if run in runs and "naive" in runs}
+    ratios = {f"{run}_over_{ref}": statistics.median(
+        a / b for a, b in zip(runs[run]["times_s"], runs[ref]["times_s"]))
+        for run, ref in (("full", "naive"), ("p2e", "naive"), ("full", "sheeprl"))
+        if run in runs and ref in runs}
     result = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
               "torch": torch.__version__, "python": platform.python_version(),
               "cpus": os.cpu_count(), "load_avg_1_5_15": os.getloadavg(),
@@ -204,9 +242,10 @@ def bench(args) -> dict:
               "batch": [BATCH, args.length], "actions": args.actions, "threads": args.threads,
               "warmup": args.warmup, "updates": args.updates, "runs": runs, **ratios,
               "target_full_over_naive": 1.0}
-    if (args.preset, args.algo, args.obs) == ("XS", "dreamerv3", "pixels"):
-        result.update({"sheeprl_0.8.4_s": SHEEPRL_XS_PIXELS_S, "target_full_over_sheeprl": 0.5,
-                       "full_over_sheeprl": runs["full"]["median_s"] / SHEEPRL_XS_PIXELS_S})
+    if args.sheeprl:
+        result.update({"sheeprl": args.sheeprl, "target_full_over_sheeprl": 0.5})
+    elif args.sheeprl_missing:
+        result["sheeprl"] = {"measured": False, "why": args.sheeprl_missing}
     return result
 
 
@@ -215,22 +254,48 @@ def report(result: dict) -> None:
           f"{BATCH} x {result['batch'][1]}, {result['threads']} threads, {result['device']}, "
           f"{result['warmup']} warm-up + "
           f"{result['updates']} timed updates, torch {result['torch']}")
-    print(f"{'run':<6} {'median s':>9} {'IQR s':>7} {'peak RSS MB':>12} {'base MB':>8} "
+    print(f"{'run':<7} {'median s':>9} {'IQR s':>7} {'peak RSS MB':>12} {'base MB':>8} "
           f"{'params':>11}")
     runs = result["runs"]
     for run, r in runs.items():
-        print(f"{run:<6} {r['median_s']:>9.3f} {r['iqr_s']:>7.3f} {r['rss_peak_mb']:>12.0f} "
+        print(f"{run:<7} {r['median_s']:>9.3f} {r['iqr_s']:>7.3f} {r['rss_peak_mb']:>12.0f} "
               f"{r['rss_base_mb']:>8.0f} {r['params']['total']:>11,}")
-    for run in ("full", "p2e"):
+    for run in ("full", "p2e", "sheeprl"):
         if run in runs:
             parts = runs[run]["params"].items()
             print(f"params {run}: " + ", ".join(f"{k} {v:,}" for k, v in parts))
         if f"{run}_over_naive" in result:
             print(f"{run} / naive_wm_only  {result[f'{run}_over_naive']:.2f}"
                   + ("  (target <= 1.0)" if run == "full" else ""))
+    sheeprl = result.get("sheeprl")
     if "full_over_sheeprl" in result:
-        print(f"full / sheeprl 0.8.4 ({SHEEPRL_XS_PIXELS_S} s)  {result['full_over_sheeprl']:.2f}"
-              f"  (target <= 0.5)")
+        print(f"full / sheeprl {sheeprl['version']} (measured in this run, alternated)  "
+              f"{result['full_over_sheeprl']:.2f}  (target <= 0.5)")
+    elif sheeprl:
+        print(f"full / sheeprl: not measured, no ratio ({sheeprl['why']})")
+
+
+def find_sheeprl(parser, args, given: bool) -> None:
+    """Sets args.sheeprl (what the sheeprl run is, or None) and args.sheeprl_missing (why there
+    is none, or None), checking the interpreter before any worker starts."""
+    args.sheeprl, args.sheeprl_missing = None, None
+    if not sheeprl_comparable(args):
+        if given:
+            print("bench: --sheeprl-python is used only for XS dreamerv3 pixels on the CPU with "
+                  "the full run", file=sys.stderr)
+        return
+    if not given:
+        if not (SHEEPRL_PYTHON.is_file() and os.access(SHEEPRL_PYTHON, os.X_OK)):
+            default = os.path.relpath(SHEEPRL_PYTHON, ROOT)
+            args.sheeprl_missing = (f"no --sheeprl-python and no {default}; "
+                                    "deploy/sheeprl-constraints.txt says how to make it")
+            return
+        args.sheeprl_python = str(SHEEPRL_PYTHON)
+    version = sheeprl_version(args.sheeprl_python)
+    if version is None:
+        parser.error(f"--sheeprl-python {args.sheeprl_python}: that interpreter has no sheeprl")
+    args.sheeprl = {"version": version, "python": args.sheeprl_python, "measured": True,
+                    "how": "in this run, in turn with the other runs (learner/bench_sheeprl.py)"}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -246,6 +311,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--updates", type=int, help="timed updates (5; tiny: 20)")
     parser.add_argument("--warmup", type=int, help="untimed updates first (2; tiny: 3)")
+    parser.add_argument("--sheeprl-python", metavar="PATH",
+                        help="interpreter of a venv with sheeprl, for the XS/dreamerv3/pixels "
+                             "comparison (default: .venv-sheeprl/bin/python if it exists)")
     parser.add_argument("--out", type=Path, help="docs/bench/learner_<preset>_<algo>_<obs>.json")
     parser.add_argument("--profile", action="store_true", help="profile one update instead")
     parser.add_argument("--worker", choices=RUNS, help=argparse.SUPPRESS)
@@ -261,11 +329,18 @@ def main(argv: list[str] | None = None) -> None:
     args.warmup = (3 if tiny else 2) if args.warmup is None else args.warmup
     if args.updates < 2 or args.warmup < 0:
         parser.error("--updates must be at least 2 (for the IQR), --warmup at least 0")
+    given = args.sheeprl_python is not None
+    if given:
+        if not (Path(args.sheeprl_python).is_file() and os.access(args.sheeprl_python, os.X_OK)):
+            parser.error(f"--sheeprl-python {args.sheeprl_python}: no such executable file")
+        # the workers start in ROOT; not resolved, as a venv's interpreter is a link out of it
+        args.sheeprl_python = os.path.abspath(args.sheeprl_python)
     if args.worker:
         worker(args)
     elif args.profile:
         profile(args)
     else:
+        find_sheeprl(parser, args, given)
         result = bench(args)
         report(result)
         out = args.out or ROOT / f"docs/bench/learner_{args.preset}_{args.algo}_{args.obs}.json"
