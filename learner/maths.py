@@ -26,8 +26,8 @@ def twohot_bins(num: int = 255, low: float = -20.0, high: float = 20.0,
     return torch.linspace(low, high, num, device=device)
 
 
-def twohot(y: Tensor, bins: Tensor) -> Tensor:
-    """Two-hot encoding [*, K] of targets y [*] over sorted bins [K]; rows sum to 1.
+def _twohot_split(y: Tensor, bins: Tensor) -> tuple[Tensor, Tensor]:
+    """(index of the bin below y [*], the weight [*] of the bin above it) over sorted bins [K].
 
     The weight is split linearly between the two neighbouring bins; values outside the range
     go entirely to the end bin.
@@ -35,11 +35,17 @@ def twohot(y: Tensor, bins: Tensor) -> Tensor:
     y = y.detach()
     k = bins.shape[0]
     below = (torch.searchsorted(bins, y.contiguous(), right=True) - 1).clamp(0, k - 2)
-    above = below + 1
     # Clamping the fraction to [0, 1] sends out-of-range values wholly to the end bin.
-    frac = ((y - bins[below]) / (bins[above] - bins[below])).clamp(0.0, 1.0).unsqueeze(-1)
+    frac = ((y - bins[below]) / (bins[below + 1] - bins[below])).clamp(0.0, 1.0)
+    return below, frac
+
+
+def twohot(y: Tensor, bins: Tensor) -> Tensor:
+    """Two-hot encoding [*, K] of targets y [*] over sorted bins [K]; rows sum to 1."""
+    below, frac = _twohot_split(y, bins)
+    k, frac = bins.shape[0], frac.unsqueeze(-1)
     return (F.one_hot(below, k).to(bins.dtype) * (1 - frac)
-            + F.one_hot(above, k).to(bins.dtype) * frac)
+            + F.one_hot(below + 1, k).to(bins.dtype) * frac)
 
 
 def twohot_mean(logits: Tensor, bins: Tensor) -> Tensor:
@@ -52,7 +58,12 @@ def twohot_loss(logits: Tensor, y: Tensor, bins: Tensor) -> Tensor:
 
     No gradient flows into y.
     """
-    return -(twohot(y, bins) * torch.log_softmax(logits, -1)).sum(-1)
+    # The two bins' log-probabilities gathered, not a dense [*, K] target: the same sum (the
+    # other K - 2 terms are exact zeros) without building it (15 x 1024 x 255 in imagination).
+    below, frac = _twohot_split(y, bins)
+    logp = torch.log_softmax(logits, -1)
+    pair = logp.gather(-1, torch.stack([below, below + 1], -1))
+    return -(pair[..., 0] * (1 - frac) + pair[..., 1] * frac)
 
 
 def unimix(logits: Tensor, mix: float = 0.01) -> Tensor:

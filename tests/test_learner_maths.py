@@ -76,6 +76,21 @@ def test_twohot_loss_hand_formula_and_no_target_gradient():
     close(logits.grad, [softmax[0], softmax[1] - 0.75, softmax[2] - 0.25])
 
 
+def test_twohot_loss_equals_the_dense_cross_entropy_exactly():
+    """The loss gathers two bins; the dense two-hot target gives the same bits, and gradients."""
+    bins = twohot_bins()
+    gen = torch.Generator().manual_seed(0)
+    logits = (3 * torch.randn(15, 64, 255, generator=gen)).requires_grad_()
+    y = torch.cat([25 * torch.randn(15, 63, generator=gen), torch.full((15, 1), 30.0)], 1)
+    y[0, :3] = bins[:3]  # exactly on bin centres, the first among them
+    dense = -(twohot(y, bins) * torch.log_softmax(logits, -1)).sum(-1)
+    (dense_grad,) = torch.autograd.grad(dense.sum(), logits)
+    gathered = twohot_loss(logits, y, bins)
+    (gathered_grad,) = torch.autograd.grad(gathered.sum(), logits)
+    torch.testing.assert_close(gathered, dense, rtol=0, atol=0)
+    torch.testing.assert_close(gathered_grad, dense_grad, rtol=0, atol=0)
+
+
 # --- unimix and straight-through sampling ----------------------------------------------------
 
 def test_unimix_floor_sum_and_identity():
