@@ -146,9 +146,15 @@ class DreamerEnv:
         action = int(action)
         if not 0 <= action < self.num_actions:
             raise ValueError(f"action: {action} outside [0, {self.num_actions})")
-        obs, reward, terminated, truncated, _ = self._env.step(action % self.native_actions)
+        obs, reward, terminated, truncated, info = self._env.step(action % self.native_actions)
         self._steps += 1
         last = terminated or truncated or self._steps >= self.time_limit
+        base = self._env.unwrapped
+        if hasattr(base, "nethack") and info.get("end_status") == base.StepStatus.ABORTED:
+            # NLE ends its own step limit as terminated (not truncated: it checks the limit
+            # before counting the step) with end_status ABORTED: a time-out, not a terminal
+            # state. Dying on that very step reads the same in NLE: a time-out too.
+            terminated = False
         return self._step_dict(obs, action, reward, first=False, last=last, terminal=terminated)
 
     def _step_dict(self, obs, action, reward, first, last, terminal) -> dict:

@@ -77,6 +77,16 @@ def test_walking_into_lava_is_terminal():
     env.close()
 
 
+def test_minihacks_own_step_limit_is_a_time_out_not_a_terminal_step():
+    env = make_env("MiniHack-River-Narrow-v0", "symbolic", time_limit=1000)
+    env._env.unwrapped._max_episode_steps = 6  # NLE's own limit (200 by default), reached first
+    episode = collect(env, lambda _: 0, seed=1)  # action 0 waits: the river is never crossed
+    assert len(episode["obs"]) == 7 and episode["is_last"][-1]
+    assert not episode["is_terminal"].any()
+    check_layout(episode, env.num_actions)
+    env.close()
+
+
 @pytest.mark.parametrize("task", ["MiniGrid-SimpleCrossingS9N1-v0", "MiniHack-Room-Random-15x15-v0"])
 def test_same_seed_same_episode(task):
     env = make_env(task, "symbolic", time_limit=15)
