@@ -1,10 +1,25 @@
 """`python -m replay_server.bench [--quick] [--out docs/bench/replay_server.json]`,
 `python -m replay_server.bench --soak MINUTES [--out docs/bench/replay_server_soak.json]`.
 
-Measures the real server (a subprocess on a free port, temp data dir) against
-plain grpcio over loopback in the same run, since the machine is shared and
-noisy: the headline figures are the pixel ratios insert/raw and sample/raw,
-against the mean of raw runs at the start and at the end.
+Measures the real server (a subprocess on a free port, temp data dir) against its limits,
+measured in the same run since the machine is shared and noisy. The headline figures are three
+ratios of pixel MB/s (`headline_ratios`), each on a fresh server filled to capacity:
+
+- insert, `--no-fsync`, 2 writers x 8 episodes per call, over plain grpcio streaming 1 MiB
+  `bytes` messages client->server over loopback (`measure_raw`'s stream); target >= 0.70;
+- sample, 16x64 batches read by one prefetching client, over the same stream server->client;
+  target >= 0.70;
+- insert, fsync (durable), 2 writers x 8 episodes per call, over the disk's rate of writing
+  the same 1.2 MB files with an fdatasync each (`measure_disk`); target >= 0.85.
+
+Each ratio takes ROUNDS (3) rounds of a fresh measurement of its limit and, right after it, of
+the figure (`interleave`; each measurement begins with os.sync(), so the write-back of earlier
+--no-fsync inserts does not compete with it). The round's ratio is figure / limit; the report
+gives the three rounds' values and ratios and their median, the headline ratio.
+
+Everything else is measured once and given as is: the insert grid (pixel 1, 8 and 32 episodes
+per call, symbolic 1; 1 and 2 writers; fsync on and off), sampling of each kind, each raw
+grpcio mode and raw disk mode, admission, eviction and sample latency under inserts.
 
 Settings: FIFO admission, uniform sampling, capacity 50k steps (500 episodes)
 for pixels and 200k steps (2000 episodes) for symbolic observations; each
@@ -26,11 +41,13 @@ import os
 import platform
 import shutil
 import signal
+import statistics
 import subprocess
 import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,7 +71,10 @@ CAPACITY = {"pixel": 50_000, "symbolic": 200_000}
 BATCH, LENGTH = 16, 64
 MESSAGE_LIMIT = 16 << 20
 RAW_MESSAGE = 1 << 20
-TARGET = 0.70
+TARGET = 0.70  # headline pixel insert and sample, of raw gRPC
+DURABLE_TARGET = 0.85  # headline durable insert, of the disk's fdatasync'd write rate
+ROUNDS = 3  # of (baseline, figure) per headline ratio
+HEADLINE_WRITERS, HEADLINE_PER_CALL = 2, 8
 MB = 1e6
 EVICTION_CAPACITY = 20_000
 WRITERS_UNDER_LOAD = 2
@@ -157,6 +177,15 @@ def fill(address: str, kind: str) -> None:
             client.insert(episodes)
 
 
+@contextlib.contextmanager
+def full_server(kind: str, fsync: bool, bar: tqdm):
+    """`replay_server`'s address once `fill`ed, the bar saying so meanwhile."""
+    with replay_server(kind, fsync) as address:
+        bar.set_postfix_str(f"fill {kind}")
+        fill(address, kind)
+        yield address
+
+
 def measure_sample(address: str, duration: float) -> dict:
     os.sync()  # else the kernel's write-back of the no-fsync inserts competes for the 2 cores
     with ReplayClient(address, max_message_bytes=MESSAGE_LIMIT) as client:
@@ -203,33 +232,58 @@ def _until(end: float, payload: bytes):
         yield payload
 
 
-def measure_raw(duration: float) -> dict:
-    """MB/s of 1 MiB messages on one stream each way, and with one message per upload call."""
+@contextlib.contextmanager
+def raw_grpc():
+    """A fresh plain-grpcio server process; yields its Upload (stream-unary) and Download
+    (unary-stream) calls on a connected channel."""
     ports, stop = _CTX.Queue(), _CTX.Event()
     proc = _CTX.Process(target=_raw_server, args=(ports, stop))
     proc.start()
     try:
-        channel = grpc.insecure_channel(f"127.0.0.1:{ports.get(timeout=60)}", _limits())
-        upload = channel.stream_unary("/raw.Raw/Upload")
-        download = channel.unary_stream("/raw.Raw/Download")
-        payload = os.urandom(RAW_MESSAGE)
-        upload(iter([payload]))  # connect
-        start = time.monotonic()
-        up = int(upload(_until(start + duration, payload))) / (time.monotonic() - start) / MB
-        start, calls = time.monotonic(), 0
-        while time.monotonic() < start + duration / 2:
-            upload(iter([payload]))
-            calls += 1
-        per_call = calls * RAW_MESSAGE / (time.monotonic() - start) / MB
-        start = time.monotonic()
-        received = sum(len(m) for m in download(str(duration).encode()))
-        down = received / (time.monotonic() - start) / MB
-        channel.close()
+        with grpc.insecure_channel(f"127.0.0.1:{ports.get(timeout=60)}", _limits()) as channel:
+            upload = channel.stream_unary("/raw.Raw/Upload")
+            upload(iter([os.urandom(RAW_MESSAGE)]))  # connect
+            yield upload, channel.unary_stream("/raw.Raw/Download")
     finally:
         stop.set()
         proc.join()
-    return {"client_to_server_MBps": up, "server_to_client_MBps": down,
-            "client_to_server_one_message_per_call_MBps": per_call}
+
+
+def raw_stream_up(upload, download, duration: float) -> float:
+    payload, start = os.urandom(RAW_MESSAGE), time.monotonic()
+    return int(upload(_until(start + duration, payload))) / (time.monotonic() - start) / MB
+
+
+def raw_calls_up(upload, download, duration: float) -> float:
+    """One message per call, for half the duration."""
+    payload, start, calls = os.urandom(RAW_MESSAGE), time.monotonic(), 0
+    while time.monotonic() < start + duration / 2:
+        upload(iter([payload]))
+        calls += 1
+    return calls * RAW_MESSAGE / (time.monotonic() - start) / MB
+
+
+def raw_stream_down(upload, download, duration: float) -> float:
+    start = time.monotonic()
+    received = sum(len(m) for m in download(str(duration).encode()))
+    return received / (time.monotonic() - start) / MB
+
+
+RAW = {"client_to_server_MBps": raw_stream_up,
+       "client_to_server_one_message_per_call_MBps": raw_calls_up,
+       "server_to_client_MBps": raw_stream_down}
+
+
+def measure_raw(duration: float) -> dict:
+    """MB/s of 1 MiB messages on one stream each way, and with one message per upload call."""
+    with raw_grpc() as calls:
+        return {key: measure(*calls, duration) for key, measure in RAW.items()}
+
+
+def raw_MBps(key: str, duration: float) -> float:
+    """One of `measure_raw`'s figures alone, on a fresh raw server."""
+    with raw_grpc() as calls:
+        return RAW[key](*calls, duration)
 
 
 # ----- the disk: the other limit of a durable insert
@@ -351,6 +405,62 @@ def measure_sample_under_inserts(duration: float) -> dict:
     for key in ("p50_ms", "p99_ms"):
         result[f"ratio_{key[:3]}"] = result["inserting"][key] / result["idle"][key]
     return result
+
+
+# ----- the headline ratios: each figure right after a fresh measurement of its limit
+
+def headline_ratios(duration: float, bar: tqdm) -> list[dict]:
+    """The pixel figures the server is judged by, each against its limit (`headline`): inserts
+    of HEADLINE_WRITERS x HEADLINE_PER_CALL episodes per call, without fsync against raw
+    gRPC client->server and with fsync against the disk's fdatasync'd writes, and one
+    prefetching client's sampling against raw gRPC server->client; on full servers."""
+    calls = f"x{HEADLINE_WRITERS} b{HEADLINE_PER_CALL}"
+
+    def insert_MBps(address: str) -> float:
+        return run_writers(address, "pixel", HEADLINE_WRITERS, HEADLINE_PER_CALL, duration)["MBps"]
+
+    with full_server("pixel", False, bar) as address:
+        rows = [headline(f"insert pixel no-fsync {calls}", "raw gRPC client->server", TARGET,
+                         lambda: raw_MBps("client_to_server_MBps", duration),
+                         lambda: insert_MBps(address), bar),
+                headline(f"sample pixel {BATCH}x{LENGTH}", "raw gRPC server->client", TARGET,
+                         lambda: raw_MBps("server_to_client_MBps", duration),
+                         lambda: measure_sample(address, duration)["MBps"], bar)]
+    with full_server("pixel", True, bar) as address:
+        rows.append(headline(f"insert pixel fsync {calls}", "disk writev + fdatasync",
+                             DURABLE_TARGET, lambda: measure_disk(duration, fsync=True),
+                             lambda: insert_MBps(address), bar))
+    return rows
+
+
+def headline(case: str, against: str, target: float, baseline: Callable[[], float],
+             figure: Callable[[], float], bar: tqdm) -> dict:
+    """One row of the report's ratios: `interleave` of two MB/s measurements, each one a step
+    of the bar, and the verdict on the median ratio."""
+    result = interleave(bar_step(bar, f"{case}: {against}", baseline), bar_step(bar, case, figure))
+    return {"case": case, "against": against, "target": target, **result,
+            "verdict": "PASS" if result["ratio"] >= target else "MISS"}
+
+
+def bar_step(bar: tqdm, label: str, measure: Callable[[], float]) -> Callable[[], float]:
+    """`measure`, with `label` on the bar while it runs and one step more after it; first
+    os.sync(), so that the write-back of earlier --no-fsync inserts does not compete."""
+    def step() -> float:
+        bar.set_postfix_str(label)
+        os.sync()
+        value = measure()
+        bar.update()
+        return value
+    return step
+
+
+def interleave(baseline: Callable[[], float], figure: Callable[[], float],
+               rounds: int = ROUNDS) -> dict:
+    """`rounds` rounds of (the baseline, then at once the figure): each round's values and its
+    ratio figure / baseline, and the median of those ratios."""
+    values = [(baseline(), figure()) for _ in range(rounds)]
+    per_round = [{"baseline_MBps": b, "MBps": f, "ratio": f / b} for b, f in values]
+    return {"rounds": per_round, "ratio": statistics.median(r["ratio"] for r in per_round)}
 
 
 # ----- soak: many writers and samplers on one durable server for minutes
@@ -584,17 +694,17 @@ def render_soak(report: dict) -> str:
 def run(quick: bool) -> dict:
     duration = 1.0 if quick else 6.0
     per_calls = {"pixel": (1, 8, 32), "symbolic": (1,)}
-    # each kind's servers, then raw x2, admission x2, disk, sample under inserts, eviction
-    steps = 2 * sum(2 * len(p) + 1 for p in per_calls.values()) + 2 + 2 + 1 + 1 + 1
-    report = {"insert": [], "sample": [], "raw_runs": []}
+    # raw, each kind's servers, admission x2, sample under inserts, eviction, disk, then
+    # ROUNDS x (baseline, figure) for each of the 3 headline ratios
+    steps = (1 + 2 * sum(2 * len(p) + 1 for p in per_calls.values()) + 2 + 1 + 1 + 1
+             + 3 * ROUNDS * 2)
+    report = {"insert": [], "sample": []}
     with tqdm(total=steps, desc="bench", file=sys.stderr) as bar:
         bar.set_postfix_str("raw grpc")
-        report["raw_runs"].append(measure_raw(duration))
+        report["raw"] = measure_raw(duration)
         bar.update()
         for kind, fsync in [(k, f) for k in per_calls for f in (True, False)]:
-            with replay_server(kind, fsync) as address:
-                bar.set_postfix_str(f"fill {kind}")
-                fill(address, kind)
+            with full_server(kind, fsync, bar) as address:
                 for per_call, writers in [(p, w) for p in per_calls[kind] for w in (1, 2)]:
                     bar.set_postfix_str(f"insert {kind} x{writers} b{per_call}")
                     report["insert"].append({
@@ -621,16 +731,13 @@ def run(quick: bool) -> dict:
         report["disk"] = {"write_MBps": measure_disk(duration, fsync=False),
                           "write_fdatasync_MBps": measure_disk(duration, fsync=True)}
         bar.update()
-        bar.set_postfix_str("raw grpc")
-        report["raw_runs"].append(measure_raw(duration))
-        bar.update()
-    report["raw"] = {k: float(np.mean([r[k] for r in report["raw_runs"]]))
-                     for k in report["raw_runs"][0]}
-    report["ratios"] = ratios(report)
+        report["ratios"] = headline_ratios(duration, bar)
     report["settings"] = {"duration_s": duration, "T": T, "obs_shapes": OBS_SHAPES,
                           "capacity_steps": CAPACITY, "admission": "fifo", "sampling": "uniform",
                           "sample_batch": [BATCH, LENGTH], "raw_message_bytes": RAW_MESSAGE,
-                          "message_limit_bytes": MESSAGE_LIMIT, "quick": quick}
+                          "message_limit_bytes": MESSAGE_LIMIT, "rounds": ROUNDS,
+                          "headline_writers": HEADLINE_WRITERS,
+                          "headline_episodes_per_call": HEADLINE_PER_CALL, "quick": quick}
     report["machine"] = machine()
     return report
 
@@ -643,25 +750,6 @@ def machine() -> dict:
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat()}
 
 
-def ratios(report: dict) -> list[dict]:
-    """Each pixel figure against raw gRPC streaming; fsync'd inserts also against the lower of
-    that and the disk's own fdatasync'd write rate (the limit a durable insert cannot pass)."""
-    raw, disk = report["raw"], report["disk"]
-    rows = []
-    for r in (r for r in report["insert"] if r["kind"] == "pixel"):
-        case = f"insert pixel {'fsync' if r['fsync'] else 'no-fsync'} x{r['writers']} " \
-               f"b{r['episodes_per_call']}"
-        rows.append({"case": case, "ratio": r["MBps"] / raw["client_to_server_MBps"]})
-        if r["fsync"]:
-            limit = min(raw["client_to_server_MBps"], disk["write_fdatasync_MBps"])
-            rows.append({"case": case + " vs disk", "ratio": r["MBps"] / limit})
-    rows += [{"case": "sample pixel 16x64", "ratio": r["MBps"] / raw["server_to_client_MBps"]}
-             for r in report["sample"] if r["kind"] == "pixel"]
-    for row in rows:
-        row["verdict"] = "PASS" if row["ratio"] >= TARGET else "MISS"
-    return rows
-
-
 def table(title: str, header: list[str], rows: list[list]) -> str:
     cells = [header] + [[f"{c:.1f}" if isinstance(c, float) else str(c) for c in r] for r in rows]
     widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
@@ -672,9 +760,9 @@ def table(title: str, header: list[str], rows: list[list]) -> str:
 def render(report: dict) -> str:
     raw, adm, under = report["raw"], report["admission"], report["sample_under_inserts"]
     return "\n".join([
-        table("raw grpcio, 1 MiB bytes messages (start of run, end of run, mean)",
-              ["direction", "start", "end", "mean MB/s"],
-              [[label, *(r[key] for r in report["raw_runs"]), raw[key]] for label, key in (
+        table("raw grpcio, 1 MiB bytes messages (one run, at the start; the ratios below "
+              "measure their own)", ["direction", "MB/s"],
+              [[label, raw[key]] for label, key in (
                   ("client->server stream", "client_to_server_MBps"),
                   ("server->client stream", "server_to_client_MBps"),
                   ("client->server 1 msg/call", "client_to_server_one_message_per_call_MBps"))]),
@@ -683,7 +771,8 @@ def render(report: dict) -> str:
               [[r["kind"], "on" if r["fsync"] else "off", r["writers"], r["episodes_per_call"],
                 r["episodes_per_s"], r["MBps"], r["p50_ms"], r["p99_ms"]]
                for r in report["insert"]]),
-        table("raw disk, 1.2 MB files as the server writes them", ["mode", "MB/s"],
+        table("raw disk, 1.2 MB files as the server writes them (one run; the durable "
+              "insert's ratio below measures its own)", ["mode", "MB/s"],
               [["writev", report["disk"]["write_MBps"]],
                ["writev + fdatasync", report["disk"]["write_fdatasync_MBps"]]]),
         table(f"sample {BATCH}x{LENGTH}, prefetch 4", ["kind", "batches/s", "MB/s", "MB/batch"],
@@ -705,8 +794,14 @@ def render(report: dict) -> str:
                                                           "fill s"],
               [[rule, r["evicted"], f"{r['seconds']:.4f}", f"{r['vs_fifo']:.1f}",
                 r["fill_seconds"]] for rule, r in report["eviction"].items()]),
-        table(f"ratios against mean raw grpcio stream (target >= {TARGET:.2f})", ["case", "ratio", ""],
-              [[r["case"], f"{r['ratio']:.2f}", r["verdict"]] for r in report["ratios"]]),
+        table(f"headline ratios: {ROUNDS} rounds of the limit, then at once the figure; per "
+              "round figure / limit MB/s = ratio, and the median ratio",
+              ["case", "against", *(f"round {i + 1}" for i in range(ROUNDS)), "median",
+               "target", ""],
+              [[r["case"], r["against"], *(f"{x['MBps']:.0f} / {x['baseline_MBps']:.0f} = "
+                                           f"{x['ratio']:.2f}" for x in r["rounds"]),
+                f"{r['ratio']:.2f}", f">= {r['target']:.2f}", r["verdict"]]
+               for r in report["ratios"]]),
     ])
 
 
