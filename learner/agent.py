@@ -5,6 +5,8 @@ imagination from every valid posterior state of the batch. `Policy` is the actin
 (encoder, RSSM, actor) with explicit recurrent state, for actor workers.
 """
 
+import warnings
+
 import torch
 from torch import nn
 
@@ -34,6 +36,7 @@ class Policy(nn.Module):
         if self.own_task_actor:
             self.task_actor = task_actor_critic.actor
         self.mix, self.action_dim = actor_critic.mix, actor_critic.action_dim
+        self.traced = {}  # evaluate -> its step traced by torch.jit at the first call (no submodule)
 
     def initial(self, batch: int) -> tuple[dict, torch.Tensor]:
         latent = self.rssm.initial(batch)
@@ -44,13 +47,21 @@ class Policy(nn.Module):
         """obs [N, ...], is_first [N] -> (new state, one-hot action [N, A]): sampled from the
         collecting actor, or with `evaluate` the task actor's most likely action."""
         latent, prev_action = state
+        inputs = (latent["deter"], latent["stoch"], prev_action, obs, is_first)
+        if evaluate not in self.traced:
+            self.traced[evaluate] = _trace(_Step(self, evaluate), inputs)
+        deter, stoch, logits, action = self.traced[evaluate](*inputs)
+        return ({"deter": deter, "stoch": stoch, "logits": logits}, action), action
+
+    def step(self, deter, stoch, prev_action, obs, is_first, evaluate: bool):
+        """forward on plain tensors, what is traced: -> (deter, stoch, logits, action)."""
         keep = (~is_first.bool()).float().unsqueeze(-1)
-        latent = {"deter": latent["deter"] * keep, "stoch": latent["stoch"] * keep.unsqueeze(-1)}
+        latent = {"deter": deter * keep, "stoch": stoch * keep.unsqueeze(-1)}
         prior = self.rssm.img_step(latent, self.rssm.img_in_action(prev_action * keep), sample=False)
         post = self.rssm.obs_step(prior, self.rssm.obs_embed(self.encoder(obs)))
         actor = self.task_actor if evaluate and self.own_task_actor else self.actor
         action = choose(unimix(actor(self.rssm.feat(post)), self.mix), sample=not evaluate)
-        return (post, action), action
+        return post["deter"], post["stoch"], post["logits"], action
 
     def act(self, state, steps: dict[str, torch.Tensor], evaluate: bool = False):
         """The workers' and evaluator's call: steps {obs [N, ...], is_first [N], reward [N]} ->
@@ -72,6 +83,30 @@ class Policy(nn.Module):
         post, _ = self.rssm.observe(self.encoder(obs[None]), action[None].float(), is_first[None])
         feat = self.rssm.feat(post)[0]
         return float(disagreement(self.ensemble(feat[:-1], action[1:].float())).mean())
+
+
+class _Step(nn.Module):
+    """Policy.step in one mode, as a module for torch.jit.trace (which then shares its weights)."""
+
+    def __init__(self, policy: Policy, evaluate: bool):
+        super().__init__()
+        self.policy, self.evaluate = policy, evaluate
+
+    def forward(self, *inputs):
+        return self.policy.step(*inputs, self.evaluate)
+
+
+def _trace(step: _Step, inputs: tuple) -> torch.jit.ScriptModule:
+    """The step as a TorchScript graph: the same aten ops (the same bits; no fusion on the CPU)
+    without Python per op, about half the CPU time of a call at batch 4. Batch sizes stay free;
+    sizes that Python arithmetic turns into a number are constants (maths.unimix). Tracing runs
+    the step once, on a forked RNG so the caller's draws are not consumed."""
+    with torch.random.fork_rng(devices=[]), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "`torch.jit.trace", DeprecationWarning)  # torch 2.13
+        # Sizes turned into constants: maths.unimix's on purpose, torch's own input checks
+        # (group_norm's batch size); tests/test_policy_step.py checks the bits.
+        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+        return torch.jit.trace(step, inputs, check_trace=False)
 
 
 def sequence_starts(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

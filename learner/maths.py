@@ -70,7 +70,9 @@ def unimix(logits: Tensor, mix: float = 0.01) -> Tensor:
     """Logits [*, C] of (1 - mix) * softmax(logits) + mix / C; identity when mix is 0."""
     if mix == 0:
         return logits
-    probs = (1 - mix) * torch.softmax(logits, -1) + mix / logits.shape[-1]
+    # int(): torch.jit.trace (agent.Policy) records a size as a tensor, and mix / size would be
+    # divided in float32; an int is a constant, divided in double as Python does.
+    probs = (1 - mix) * torch.softmax(logits, -1) + mix / int(logits.shape[-1])
     return torch.log(probs)
 
 

@@ -1,0 +1,108 @@
+"""The acting policy's step (learner/agent.py: traced by torch.jit, with fewer ops) returns the
+same bits as the plain module code it replaced, kept here as `reference`: for the same weights,
+state, observations and RNG state, the same states, actions and RNG state after, over steps
+with resets, in both modes, at several batch sizes and across a weight reload."""
+
+import pytest
+import torch
+from torch.nn import functional as F
+
+from learner.agent import Agent
+from learner.config import load
+
+
+def old_unimix(logits, mix):
+    if mix == 0:
+        return logits
+    return torch.log((1 - mix) * torch.softmax(logits, -1) + mix / logits.shape[-1])
+
+
+def old_sample(logits):
+    probs = torch.softmax(logits, -1)
+    u = torch.rand(probs.shape[:-1] + (1,), dtype=probs.dtype)
+    index = (probs.cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
+    return F.one_hot(index, probs.shape[-1]).to(probs.dtype)
+
+
+def old_choose(logits, sample):
+    index = torch.multinomial(logits.softmax(-1), 1).squeeze(-1) if sample else logits.argmax(-1)
+    return F.one_hot(index, logits.shape[-1]).float()
+
+
+@torch.no_grad()
+def reference(policy, state, obs, is_first, evaluate):
+    """Policy.forward as of commit 9efa51d, RSSM.img_step and obs_step inlined."""
+    (latent, prev_action), rssm = state, policy.rssm
+    keep = (~is_first.bool()).float().unsqueeze(-1)
+    deter, stoch = latent["deter"] * keep, latent["stoch"] * keep.unsqueeze(-1)
+    x = rssm.img_in_post(rssm.img_in_stoch(stoch.flatten(-2))
+                         + rssm.img_in_action(prev_action * keep))
+    deter = rssm.gru(x, deter)
+    logits = rssm.obs_post(rssm.obs_deter(deter) + rssm.obs_embed(policy.encoder(obs)))
+    logits = old_unimix(logits.unflatten(-1, (rssm.stoch, rssm.classes)), rssm.mix)
+    post = {"deter": deter, "stoch": old_sample(logits), "logits": logits}
+    actor = policy.task_actor if evaluate and policy.own_task_actor else policy.actor
+    action = old_choose(old_unimix(actor(rssm.feat(post)), policy.mix), sample=not evaluate)
+    return (post, action), action
+
+
+def bits(x: torch.Tensor) -> torch.Tensor:
+    """Floats as their bit patterns: -0.0 and 0.0 differ, as any two NaNs."""
+    return x.view(torch.int32) if x.dtype == torch.float32 else x
+
+
+def flat(state, action) -> list[torch.Tensor]:
+    latent, prev_action = state
+    return [latent["deter"], latent["stoch"], latent["logits"], prev_action, action]
+
+
+# The actor bench's policy (actors/bench.py); a vector one with sharp posteriors of 31 classes,
+# whose tiny probabilities show the unimix share at full precision (a float32 division mix / 31
+# would round it differently: maths.unimix); an image one; a grid one with two actors.
+CASES = {
+    "minigrid3-cpu": (["minigrid3-cpu"], [], (7, 7, 3), "uint8", 7),
+    "image": (["dreamerv3", "tiny"], [], (64, 64, 3), "uint8", 4),
+    "vector": (["dreamerv3", "tiny"], ["model.classes=31"], (5,), "float32", 4),
+    "p2e-separate": (["dreamerv2", "tiny", "p2e"], ["plan2explore.separate_policies=true"],
+                     (7, 7, 3), "uint8", 5),
+}
+
+
+def make_obs(shape, dtype, n, gen):
+    if dtype == "uint8":
+        high = 256 if len(shape) == 3 and shape[0] >= 16 else 11  # pixels, or grid cells
+        return torch.randint(0, high, (n, *shape), generator=gen, dtype=torch.uint8)
+    return 3 * torch.randn(n, *shape, generator=gen)
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_policy_step_gives_the_reference_bits(case):
+    presets, overrides, shape, dtype, actions = CASES[case]
+    config = load(presets, overrides)
+    torch.manual_seed(0)
+    policy = Agent(shape, dtype, actions, config).policy()
+    if case == "vector":
+        with torch.no_grad():
+            policy.rssm.obs_post[-1].weight.mul_(30)
+    other = Agent(shape, dtype, actions, config).policy().state_dict()
+    gen = torch.Generator().manual_seed(1)
+    for phase, (n, evaluate) in enumerate([(4, False), (4, True), (1, False), (16, False),
+                                           (4, False), (3, True)]):
+        if phase == 4:  # the traced steps see weights loaded in place
+            policy.load_acting_weights(other)
+        steps = [(make_obs(shape, dtype, n, gen),
+                  torch.ones(n, dtype=torch.bool) if t == 0 else torch.rand(n, generator=gen) < 0.3)
+                 for t in range(6)]
+        runs = []
+        for step in (reference, lambda p, *a: p(*a)):
+            torch.manual_seed(10 + phase)
+            state, outs = policy.initial(n), []
+            for obs, is_first in steps:
+                state, action = step(policy, state, obs, is_first, evaluate)
+                outs.append(([bits(x) for x in flat(state, action)], torch.get_rng_state()))
+            runs.append(outs)
+        for t, ((want, want_rng), (got, got_rng)) in enumerate(zip(*runs)):
+            for name, w, g in zip(("deter", "stoch", "logits", "prev_action", "action"), want, got):
+                assert w.dtype == g.dtype and torch.equal(w, g), (phase, t, name)
+            assert torch.equal(want_rng, got_rng), (phase, t, "RNG state")
+    assert policy.training  # tracing left the modules' mode as it was
