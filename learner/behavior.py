@@ -19,7 +19,13 @@ from learner.world_model import ScalarHead, WorldModel
 
 def choose(logits: torch.Tensor, sample: bool = True) -> torch.Tensor:
     """One-hot actions [N, A] from logits [N, A]: sampled, or the mode."""
-    index = torch.multinomial(logits.softmax(-1), 1).squeeze(-1) if sample else logits.argmax(-1)
+    if sample:
+        # torch.multinomial(probs, 1)'s own draw, argmax probs / q with q ~ Exp(1) (the same
+        # bits and draws), without its dozen small ops checking the probabilities.
+        probs = logits.softmax(-1)
+        index = (probs / torch.empty_like(probs).exponential_()).argmax(-1)
+    else:
+        index = logits.argmax(-1)
     return nn.functional.one_hot(index, logits.shape[-1]).float()
 
 
