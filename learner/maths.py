@@ -87,8 +87,10 @@ def sample_straight_through(logits: Tensor, generator: torch.Generator | None = 
     # which was 10x slower here).
     u = torch.rand(probs.shape[:-1] + (1,), generator=generator, device=probs.device,
                    dtype=probs.dtype)
-    index = (probs.detach().cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
-    onehot = F.one_hot(index, probs.shape[-1]).to(probs.dtype)
+    # The class: how many cumulative probabilities lie below u (the cumulative sum of
+    # probabilities never decreases, so searchsorted counts them).
+    index = torch.searchsorted(probs.detach().cumsum(-1), u).clamp(max=probs.shape[-1] - 1)
+    onehot = torch.zeros_like(probs).scatter_(-1, index, 1.0)
     if not (torch.is_grad_enabled() and probs.requires_grad):
         return onehot
     # Parenthesised so the forward value is exactly the one-hot: (1 + p) - p need not be 1.
