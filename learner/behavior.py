@@ -23,10 +23,10 @@ def choose(logits: torch.Tensor, sample: bool = True) -> torch.Tensor:
         # torch.multinomial(probs, 1)'s own draw, argmax probs / q with q ~ Exp(1) (the same
         # bits and draws), without its dozen small ops checking the probabilities.
         probs = logits.softmax(-1)
-        index = (probs / torch.empty_like(probs).exponential_()).argmax(-1)
+        index = (probs / torch.empty_like(probs).exponential_()).argmax(-1, keepdim=True)
     else:
-        index = logits.argmax(-1)
-    return nn.functional.one_hot(index, logits.shape[-1]).float()
+        index = logits.argmax(-1, keepdim=True)
+    return torch.zeros_like(logits).scatter_(-1, index, 1.0)
 
 
 class ActorCritic(nn.Module):
