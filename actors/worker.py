@@ -45,6 +45,11 @@ class EnvWorker:
         self.version = 0
         self.score_episodes = score_episodes
         self.steps = [env.reset(seed=seed * 1000 + i) for i, env in enumerate(self.envs)]
+        # The policy's input [N, ...] per key: numpy rows written in place each step, which
+        # torch reads without a copy (np.stack and torch.as_tensor per key cost 10x more).
+        self.batch = {key: np.stack([s[key] for s in self.steps])
+                      for key in ("obs", "is_first", "reward")}
+        self.inputs = {key: torch.from_numpy(rows) for key, rows in self.batch.items()}
         self.episodes = [defaultdict(list) for _ in self.envs]
         self.state = self.policy.initial(len(self.envs))
 
@@ -104,9 +109,10 @@ class EnvWorker:
         """Each env's action index, and per env what the policy recorded of the step."""
         if self.version == 0 and self.policy.prefill_at_random:
             return self.rng.integers(0, self.action_dim, len(self.envs)), {}
-        steps = {key: torch.as_tensor(np.stack([s[key] for s in self.steps]))
-                 for key in ("obs", "is_first", "reward")}
-        self.state, action, extras = self.policy.act(self.state, steps)
+        for key, rows in self.batch.items():
+            for i, step in enumerate(self.steps):
+                rows[i] = step[key]
+        self.state, action, extras = self.policy.act(self.state, self.inputs)
         return action.argmax(-1).numpy(), extras
 
     def _finish(self, i: int) -> float:
