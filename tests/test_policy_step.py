@@ -1,15 +1,20 @@
 """The acting policy's step (learner/agent.py: traced by torch.jit, with fewer ops) returns the
 same bits as the plain module code it replaced, kept here as `reference`: for the same weights,
 state, observations and RNG state, the same states, actions and RNG state after, over steps
-with resets, in both modes, at several batch sizes and across a weight reload."""
+with resets, in both modes, at several batch sizes and across a weight reload. Its samplers,
+which training uses too, give the old ones' bits (and gradients) on their own."""
 
 import pytest
 import torch
 from torch.nn import functional as F
 
 from learner.agent import Agent
+from learner.behavior import choose
 from learner.config import load
+from learner.maths import sample_straight_through
 
+
+# maths.unimix, maths.sample_straight_through and behavior.choose as of commit 9efa51d
 
 def old_unimix(logits, mix):
     if mix == 0:
@@ -20,8 +25,11 @@ def old_unimix(logits, mix):
 def old_sample(logits):
     probs = torch.softmax(logits, -1)
     u = torch.rand(probs.shape[:-1] + (1,), dtype=probs.dtype)
-    index = (probs.cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
-    return F.one_hot(index, probs.shape[-1]).to(probs.dtype)
+    index = (probs.detach().cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
+    onehot = F.one_hot(index, probs.shape[-1]).to(probs.dtype)
+    if not (torch.is_grad_enabled() and probs.requires_grad):
+        return onehot
+    return onehot + (probs - probs.detach())
 
 
 def old_choose(logits, sample):
@@ -106,3 +114,32 @@ def test_policy_step_gives_the_reference_bits(case):
                 assert w.dtype == g.dtype and torch.equal(w, g), (phase, t, name)
             assert torch.equal(want_rng, got_rng), (phase, t, "RNG state")
     assert policy.training  # tracing left the modules' mode as it was
+
+
+@pytest.mark.parametrize("shape", [(4, 7), (1024, 5), (1, 31)])
+def test_choose_gives_the_old_bits_and_draws(shape):
+    """behavior.choose (also imagination's and IMPALA's) against multinomial and one_hot."""
+    gen = torch.Generator().manual_seed(0)
+    for seed in range(20):
+        logits = 4 * torch.randn(shape, generator=gen)
+        logits[0, 0] = -torch.inf  # a class that cannot be drawn
+        for sample in (True, False):
+            torch.manual_seed(seed)
+            want = old_choose(logits, sample), torch.get_rng_state()
+            torch.manual_seed(seed)
+            got = choose(logits, sample), torch.get_rng_state()
+            assert torch.equal(bits(want[0]), bits(got[0])) and torch.equal(want[1], got[1])
+
+
+def test_sample_straight_through_gives_the_old_bits_and_gradients():
+    gen = torch.Generator().manual_seed(0)
+    for seed in range(20):
+        logits = (8 * torch.randn(16, 4, 16, generator=gen)).requires_grad_()
+        weight = torch.randn(16, 4, 16, generator=gen)
+        results = []
+        for sample in (old_sample, sample_straight_through):
+            torch.manual_seed(seed)
+            value = sample(logits)
+            results.append((value, *torch.autograd.grad((value * weight).sum(), logits)))
+        for want, got in zip(*results):
+            assert torch.equal(bits(want), bits(got))
