@@ -99,9 +99,10 @@ class _Step(nn.Module):
 def _trace(step: _Step, inputs: tuple) -> torch.jit.ScriptModule:
     """The step as a TorchScript graph: the same aten ops (the same bits; no fusion on the CPU)
     without Python per op, about half the CPU time of a call at batch 4. Batch sizes stay free;
-    sizes that Python arithmetic turns into a number are constants (maths.unimix). Tracing runs
-    the step once, on a forked RNG so the caller's draws are not consumed. Frozen, the graph
-    holds the weights themselves (loaded in place, never copied) instead of looking each up."""
+    the device, the dtypes and sizes that Python arithmetic turns into a number (maths.unimix)
+    are the first call's constants. Tracing runs the step once, on a forked RNG so the caller's
+    draws are not consumed. Frozen, the graph holds the weights themselves (loaded in place,
+    never copied) instead of looking each up."""
     with torch.random.fork_rng(devices=[]), warnings.catch_warnings():
         warnings.filterwarnings("ignore", "`torch.jit.", DeprecationWarning)  # torch 2.13
         # Sizes turned into constants: maths.unimix's on purpose, torch's own input checks
