@@ -36,7 +36,7 @@ class Policy(nn.Module):
         if self.own_task_actor:
             self.task_actor = task_actor_critic.actor
         self.mix, self.action_dim = actor_critic.mix, actor_critic.action_dim
-        self.traced = {}  # evaluate -> its step traced by torch.jit at the first call (no submodule)
+        self.traced = {}  # evaluate -> its step, traced at the first call (a dict: no submodule)
 
     def initial(self, batch: int) -> tuple[dict, torch.Tensor]:
         latent = self.rssm.initial(batch)
