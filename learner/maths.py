@@ -70,7 +70,9 @@ def unimix(logits: Tensor, mix: float = 0.01) -> Tensor:
     """Logits [*, C] of (1 - mix) * softmax(logits) + mix / C; identity when mix is 0."""
     if mix == 0:
         return logits
-    probs = (1 - mix) * torch.softmax(logits, -1) + mix / logits.shape[-1]
+    # int(): torch.jit.trace (agent.Policy) records a size as a tensor, and mix / size would be
+    # divided in float32; an int is a constant, divided in double as Python does.
+    probs = (1 - mix) * torch.softmax(logits, -1) + mix / int(logits.shape[-1])
     return torch.log(probs)
 
 
@@ -85,8 +87,10 @@ def sample_straight_through(logits: Tensor, generator: torch.Generator | None = 
     # which was 10x slower here).
     u = torch.rand(probs.shape[:-1] + (1,), generator=generator, device=probs.device,
                    dtype=probs.dtype)
-    index = (probs.detach().cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
-    onehot = F.one_hot(index, probs.shape[-1]).to(probs.dtype)
+    # The class: how many cumulative probabilities lie below u (the cumulative sum of
+    # probabilities never decreases, so searchsorted counts them).
+    index = torch.searchsorted(probs.detach().cumsum(-1), u).clamp(max=probs.shape[-1] - 1)
+    onehot = torch.zeros_like(probs).scatter_(-1, index, 1.0)
     if not (torch.is_grad_enabled() and probs.requires_grad):
         return onehot
     # Parenthesised so the forward value is exactly the one-hot: (1 + p) - p need not be 1.
