@@ -51,6 +51,9 @@ class Policy(nn.Module):
         if evaluate not in self.traced:
             self.traced[evaluate] = _trace(_Step(self, evaluate), inputs)
         deter, stoch, logits, action = self.traced[evaluate](*inputs)
+        if not torch.isfinite(logits).all():  # what torch.multinomial's checks used to catch
+            raise FloatingPointError("the policy's latent logits are not finite: non-finite "
+                                     "weights or observations")
         return ({"deter": deter, "stoch": stoch, "logits": logits}, action), action
 
     def step(self, deter, stoch, prev_action, obs, is_first, evaluate: bool):
@@ -98,17 +101,18 @@ class _Step(nn.Module):
 
 def _trace(step: _Step, inputs: tuple) -> torch.jit.ScriptModule:
     """The step as a TorchScript graph: the same aten ops (the same bits; no fusion on the CPU)
-    without Python per op, about half the CPU time of a call at batch 4. Batch sizes stay free;
-    the device, the dtypes and sizes that Python arithmetic turns into a number (maths.unimix)
-    are the first call's constants. Tracing runs the step once, on a forked RNG so the caller's
-    draws are not consumed. Frozen, the graph holds the weights themselves (loaded in place,
-    never copied) instead of looking each up."""
+    without Python per op. Batch sizes stay free; the device, the dtypes and sizes that Python
+    arithmetic turns into a number (maths.unimix) are the first call's constants. Tracing runs
+    the step once, on a forked RNG so the caller's draws are not consumed. Not frozen: freezing
+    makes the weights constants and merges equal ones (every fresh LayerNorm's ones and zeros),
+    so weights loaded in place later would reach only one of each merged group; the traced
+    graph looks each parameter up, the module's own tensors."""
     with torch.random.fork_rng(devices=[]), warnings.catch_warnings():
         warnings.filterwarnings("ignore", "`torch.jit.", DeprecationWarning)  # torch 2.13
         # Sizes turned into constants: maths.unimix's on purpose, torch's own input checks
         # (group_norm's batch size); tests/test_policy_step.py checks the bits.
         warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
-        return torch.jit.freeze(torch.jit.trace(step, inputs, check_trace=False).eval())
+        return torch.jit.trace(step, inputs, check_trace=False)
 
 
 def sequence_starts(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -26,7 +26,7 @@ def choose(logits: torch.Tensor, sample: bool = True) -> torch.Tensor:
         index = (probs / torch.empty_like(probs).exponential_()).argmax(-1, keepdim=True)
     else:
         index = logits.argmax(-1, keepdim=True)
-    return torch.zeros_like(logits).scatter_(-1, index, 1.0)
+    return torch.zeros_like(logits, dtype=torch.float32).scatter_(-1, index, 1.0)
 
 
 class ActorCritic(nn.Module):

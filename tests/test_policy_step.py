@@ -92,7 +92,10 @@ def test_policy_step_gives_the_reference_bits(case):
     if case == "vector":
         with torch.no_grad():
             policy.rssm.obs_post[-1].weight.mul_(30)
-    other = Agent(shape, dtype, actions, config).policy().state_dict()
+    # other weights, every tensor its own (fresh LayerNorms are all ones and zeros: a graph that
+    # merged equal weights when traced would miss the reload of all but one of them)
+    other = {k: v + torch.randn(v.shape) if v.is_floating_point() else v
+             for k, v in Agent(shape, dtype, actions, config).policy().state_dict().items()}
     gen = torch.Generator().manual_seed(1)
     for phase, (n, evaluate) in enumerate([(4, False), (4, True), (1, False), (16, False),
                                            (4, False), (3, True)]):
@@ -143,3 +146,15 @@ def test_sample_straight_through_gives_the_old_bits_and_gradients():
             results.append((value, *torch.autograd.grad((value * weight).sum(), logits)))
         for want, got in zip(*results):
             assert torch.equal(bits(want), bits(got))
+
+
+def test_a_policy_with_non_finite_weights_refuses_to_act():
+    presets, overrides, shape, dtype, actions = CASES["minigrid3-cpu"]
+    policy = Agent(shape, dtype, actions, load(presets, overrides)).policy()
+    obs = make_obs(shape, dtype, 4, torch.Generator().manual_seed(0))
+    policy(policy.initial(4), obs, torch.ones(4, dtype=torch.bool), False)  # traced, acts
+    weights = {k: v.clone() for k, v in policy.state_dict().items()}
+    weights["rssm.obs_embed.weight"][0, 0] = float("nan")
+    policy.load_acting_weights(weights)
+    with pytest.raises(FloatingPointError, match="not finite"):
+        policy(policy.initial(4), obs, torch.ones(4, dtype=torch.bool), False)
