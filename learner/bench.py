@@ -13,7 +13,7 @@ update each per round, so load bursts hit them alike, and ratios are medians of 
 Peak memory is each worker's own RSS high-water mark (getrusage); tracemalloc would miss it,
 as tensors come from torch's C++ allocator. `rss_base_mb`: the mark before the model is built.
 XS/dreamerv3/pixels on the CPU is also timed against sheeprl's DreamerV3 XS gradient step, run
-by this bench in the same round-robin: a "sheeprl" worker, `learner/bench_sheeprl.py` (sheeprl's
+by this bench in the same round-robin: a "sheeprl" worker, `scripts/bench_sheeprl.py` (sheeprl's
 own agent, configs and `train`; its docstring says what one step includes), started with the
 interpreter of a venv that has sheeprl (`--sheeprl-python`; by default `.venv-sheeprl/bin/python`
 when it exists: deploy/sheeprl-constraints.txt says how to make it). `full_over_sheeprl` is the
@@ -53,7 +53,7 @@ OBS = {"pixels": ((64, 64, 3), 256), "symbolic": ((7, 7, 3), 11)}  # shape, valu
 PAPER_ACTIONS = {"minigrid3": 7, "minihack4": 8, "minihack8": 8}  # other presets: 7
 RUNS = ("naive", "full", "p2e")
 SHEEPRL_PYTHON = ROOT / ".venv-sheeprl/bin/python"  # the default --sheeprl-python, if it exists
-SHEEPRL_WORKER = ROOT / "learner/bench_sheeprl.py"
+SHEEPRL_WORKER = ROOT / "scripts/bench_sheeprl.py"
 
 
 def make_batch(obs: str, gen: torch.Generator, length: int, actions: int
@@ -191,7 +191,7 @@ def sheeprl_version(python: str) -> str | None:
 
 
 def worker_command(args, run: str) -> list[str]:
-    if run == "sheeprl":  # -P: learner/ (the script's folder) is not put on its sys.path
+    if run == "sheeprl":  # -P: scripts/ (the script's folder) is not put on its sys.path
         return [args.sheeprl_python, "-P", str(SHEEPRL_WORKER), "--threads", str(args.threads),
                 "--actions", str(args.actions), "--batch", str(BATCH),
                 "--length", str(args.length)]
@@ -295,7 +295,7 @@ def find_sheeprl(parser, args, given: bool) -> None:
     if version is None:
         parser.error(f"--sheeprl-python {args.sheeprl_python}: that interpreter has no sheeprl")
     args.sheeprl = {"version": version, "python": args.sheeprl_python, "measured": True,
-                    "how": "in this run, in turn with the other runs (learner/bench_sheeprl.py)"}
+                    "how": "in this run, in turn with the other runs (scripts/bench_sheeprl.py)"}
 
 
 def main(argv: list[str] | None = None) -> None:

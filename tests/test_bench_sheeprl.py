@@ -1,4 +1,4 @@
-"""`python -m learner.bench`'s sheeprl run (`--sheeprl-python`, learner/bench_sheeprl.py), without
+"""`python -m learner.bench`'s sheeprl run (`--sheeprl-python`, scripts/bench_sheeprl.py), without
 sheeprl: a bad interpreter is refused before any worker starts, and the round-robin, ratio and
 report are checked on fake workers that speak the workers' protocol with set times."""
 

@@ -1,7 +1,7 @@
 """sheeprl 0.8.4's DreamerV3 XS gradient step, timed as a worker of `python -m learner.bench`.
 
 Run by the interpreter of sheeprl's own venv (it cannot import this project, so it imports nothing
-from `learner`): `.venv-sheeprl/bin/python learner/bench_sheeprl.py [--threads 2] [--actions 7]
+from `learner`): `.venv-sheeprl/bin/python scripts/bench_sheeprl.py [--threads 2] [--actions 7]
 [--batch 16] [--length 64]` (deploy/sheeprl-constraints.txt says how to make that venv).
 `learner.bench` starts it when it times XS/dreamerv3/pixels and takes turns with it, as with its
 own workers; it speaks their protocol on stdout: first one JSON line
