@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from learner.maths import disagreement, imagined_targets, percentile_scale, unimix
-from learner.nets import mlp
+from learner.nets import OneHotFeat, mlp
 from learner.world_model import ScalarHead, WorldModel
 
 
@@ -50,18 +50,28 @@ class ActorCritic(nn.Module):
              start_cont: torch.Tensor, reward_fn: Callable) -> tuple[torch.Tensor, torch.Tensor, dict]:
         """(actor loss, critic loss, metrics) from imagining H steps from start [N, ...].
 
-        start_cont [N]: 1 - is_terminal of the start states. reward_fn(feat [H+1, N, F],
-        actions [H+1, N, A]) -> [H+1, N]. The world model is not updated here: imagination
+        start_cont [N]: 1 - is_terminal of the start states. reward_fn(feat [H+1, N, F] (a
+        OneHotFeat), actions [H+1, N, A]) -> [H+1, N]. The world model is not updated here: imagination
         runs without gradients (REINFORCE needs none through the dynamics).
         """
         cfg = self.cfg
+        logits = []  # the actor's at each imagined decision, kept with their gradients
+
+        def policy(feat):
+            with torch.enable_grad():
+                logits.append(self.logits(feat))
+            return choose(logits[-1].detach())
+
         with torch.no_grad():
-            states, actions = world_model.rssm.imagine(self.act, start, cfg.horizon)
-            feat = world_model.rssm.feat(states)
+            states, actions = world_model.rssm.imagine(policy, start, cfg.horizon)
+            feat = world_model.rssm.onehot_feat(states)
             reward = reward_fn(feat, actions)
             cont = cfg.discount * world_model.cont(feat)
             cont[0] = cfg.discount * start_cont
-            value = (self.slow_critic if cfg.critic_target == "slow" else self.critic)(feat)
+        critic_out = self.critic.net(feat)  # [H+1, N, 1 or K]: the values and the loss's
+        with torch.no_grad():
+            slow = cfg.critic_target == "slow"
+            value = self.slow_critic(feat) if slow else self.critic.mean(critic_out.detach())
             returns, target, weight = imagined_targets(reward, cont, value, cfg.lam, cfg.discount,
                                                        cfg.returns)
             steps = target.shape[0]  # the actor's steps: H (returns=next) or H - 1 (arrival)
@@ -71,14 +81,15 @@ class ActorCritic(nn.Module):
                 scale, new_range = percentile_scale(returns, None if first else self.return_range)
                 self.return_range.copy_(new_range)
                 advantage = advantage / scale
-            slow_value = self.slow_critic(feat[:-1]) if cfg.slowreg else None
-        logp_all = self.logits(feat[:steps]).log_softmax(-1)
+            if cfg.slowreg:
+                slow_value = value[:-1] if slow else self.slow_critic(feat[:-1])
+        logp_all = torch.stack(logits[:steps]).log_softmax(-1)
         logp = (logp_all * actions[:steps]).sum(-1)
         entropy = -(logp_all.exp() * logp_all).sum(-1)
         actor_loss = -(weight[:steps] * (logp * advantage + cfg.entropy * entropy)).mean()
-        critic_loss = self.critic.loss(feat[:-1], returns)
-        if slow_value is not None:
-            critic_loss = critic_loss + cfg.slowreg * self.critic.loss(feat[:-1], slow_value)
+        critic_loss = self.critic.nll(critic_out[:-1], returns)
+        if cfg.slowreg:
+            critic_loss = critic_loss + cfg.slowreg * self.critic.nll(critic_out[:-1], slow_value)
         critic_loss = (weight[:-1] * critic_loss).mean()
         metrics = {"imagined_return": returns[0].mean(), "imagined_reward": reward[1:].mean(),
                    "actor_entropy": entropy.mean(), "advantage": advantage.mean()}
@@ -129,9 +140,9 @@ class Plan2Explore(nn.Module):
         self.net = nn.Sequential(*layers, EnsembleLinear(k, units, target_dim))
         self.members = k
 
-    def forward(self, feat: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def forward(self, feat: torch.Tensor | OneHotFeat, action: torch.Tensor) -> torch.Tensor:
         """[*, F], [*, A] -> predictions [K, *, target]."""
-        x = torch.cat([feat, action], -1)
+        x = torch.cat([feat.dense() if isinstance(feat, OneHotFeat) else feat, action], -1)
         lead = x.shape[:-1]
         return self.net(x.reshape(-1, x.shape[-1])).reshape(self.members, *lead, -1)
 

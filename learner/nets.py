@@ -7,6 +7,7 @@ Observation kinds (`obs_kind`), decided by shape and dtype, never by environment
 """
 
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -69,8 +70,76 @@ def copy_weights(module: nn.Module, state: dict[str, torch.Tensor]) -> None:
             tensor.copy_(state[name])
 
 
+@dataclass(frozen=True)
+class OneHotFeat:
+    """Model features [deter, stoch] [*, D + S*C] of states whose stoch is exactly one-hot
+    (imagined states, detached posterior samples), kept as deter [*, D] and each group's class
+    as a flat column index [*, S] (s * C + c). A `FeatLinear` adds S weight columns instead of
+    multiplying S*C mostly-zero inputs (1024 of the tiny model's 1152): the same sum, rounded
+    in another order. Slicing works on the leading dims; `dense()` builds the tensor."""
+
+    deter: torch.Tensor
+    index: torch.Tensor
+    width: int  # S*C
+
+    def __getitem__(self, key: int | slice) -> "OneHotFeat":
+        if not isinstance(key, (int, slice)):  # feat[..., 0] would slice index, not features
+            raise TypeError(f"OneHotFeat: index the first dim only, got {key!r}")
+        return OneHotFeat(self.deter[key], self.index[key], self.width)
+
+    @property
+    def shape(self) -> torch.Size:
+        return torch.Size((*self.deter.shape[:-1], self.deter.shape[-1] + self.width))
+
+    @property
+    def device(self) -> torch.device:
+        return self.deter.device
+
+    def dense(self) -> torch.Tensor:
+        onehot = self.deter.new_zeros(*self.index.shape[:-1], self.width)
+        return torch.cat([self.deter, onehot.scatter_(-1, self.index, 1.0)], -1)
+
+
+class _ColumnSum(torch.autograd.Function):
+    """embedding_bag's sum of rows, whose backward adds the gradient into each group's rows
+    with index_add_: 2x faster on the CPU than embedding_bag's sort-based backward."""
+
+    @staticmethod
+    def forward(ctx, flat: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(flat)
+        ctx.rows = table.shape[0]
+        return F.embedding_bag(flat, table, mode="sum")
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (flat,) = ctx.saved_tensors
+        grad_table = grad.new_zeros(ctx.rows, grad.shape[-1])
+        for group in range(flat.shape[1]):
+            grad_table.index_add_(0, flat[:, group], grad)
+        return None, grad_table
+
+
+def onehot_linear(index: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """x @ weight.T for x [*, I] one-hot at the columns index [*, S] (S ones per row): the sum
+    of those columns of weight [O, I], [*, O]."""
+    flat = index.reshape(-1, index.shape[-1])
+    out = _ColumnSum.apply(flat, weight.t().contiguous())
+    return out.reshape(*index.shape[:-1], weight.shape[0])
+
+
+class FeatLinear(nn.Linear):
+    """nn.Linear that also takes `OneHotFeat` (the first layer of every MLP)."""
+
+    def forward(self, x):
+        if isinstance(x, OneHotFeat):
+            deter = x.deter.shape[-1]
+            return (F.linear(x.deter, self.weight[:, :deter], self.bias)
+                    + onehot_linear(x.index, self.weight[:, deter:]))
+        return super().forward(x)
+
+
 def dense(inp: int, out: int, norm: bool, act: str) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(inp, out, bias=not norm),
+    return nn.Sequential(FeatLinear(inp, out, bias=not norm),
                          *([nn.LayerNorm(out)] if norm else []), ACTIVATIONS[act]())
 
 
@@ -78,7 +147,7 @@ def mlp(inp: int, out: int, units: int, layers: int, norm: bool, act: str,
         zero_out: bool = False) -> nn.Sequential:
     """`layers` hidden dense layers, then a linear output (zero-initialised for DreamerV3 heads)."""
     hidden = [dense(inp if i == 0 else units, units, norm, act) for i in range(layers)]
-    head = nn.Linear(units if layers else inp, out)
+    head = (nn.Linear if layers else FeatLinear)(units if layers else inp, out)
     if zero_out:
         nn.init.zeros_(head.weight)
         nn.init.zeros_(head.bias)

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from learner.maths import sample_straight_through, unimix
-from learner.nets import ACTIVATIONS, LayerNormGRU, dense
+from learner.nets import ACTIVATIONS, LayerNormGRU, OneHotFeat, dense, onehot_linear
 
 
 class RSSM(nn.Module):
@@ -33,6 +33,7 @@ class RSSM(nn.Module):
         self.obs_embed = nn.Linear(embed_dim, u, bias=not norm)
         self.obs_post = nn.Sequential(*([nn.LayerNorm(u)] if norm else []), ACTIVATIONS[act](),
                                       nn.Linear(u, s * c))
+        self.register_buffer("group_offsets", torch.arange(s) * c, persistent=False)
 
     @property
     def feat_dim(self) -> int:
@@ -48,15 +49,24 @@ class RSSM(nn.Module):
     def feat(state: dict[str, torch.Tensor]) -> torch.Tensor:
         return torch.cat([state["deter"], state["stoch"].flatten(-2)], -1)
 
+    def onehot_feat(self, state: dict[str, torch.Tensor]) -> OneHotFeat:
+        """feat(state) as OneHotFeat; only for states whose stoch is an exact one-hot (samples
+        without a gradient path: imagined states, detached posteriors)."""
+        index = state["stoch"].argmax(-1) + self.group_offsets
+        return OneHotFeat(state["deter"], index, self.stoch * self.classes)
+
     def _latent(self, logits: torch.Tensor) -> dict[str, torch.Tensor]:
         logits = unimix(logits.unflatten(-1, (self.stoch, self.classes)), self.mix)
         return {"stoch": sample_straight_through(logits), "logits": logits}
 
-    def img_step(self, state: dict, action_in: torch.Tensor, sample: bool = True
-                 ) -> dict[str, torch.Tensor]:
+    def img_step(self, state: dict, action_in: torch.Tensor, sample: bool = True,
+                 stoch_index: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Prior of the next state; `action_in` is img_in_action(action), [*, U]. Without
-        `sample` only deter is computed: when a posterior follows, the prior's sample is unused."""
-        x = self.img_in_post(self.img_in_stoch(state["stoch"].flatten(-2)) + action_in)
+        `sample` only deter is computed: when a posterior follows, the prior's sample is unused.
+        `stoch_index` (OneHotFeat.index of the state) replaces the one-hot stoch's product."""
+        stoch_in = (self.img_in_stoch(state["stoch"].flatten(-2)) if stoch_index is None
+                    else onehot_linear(stoch_index, self.img_in_stoch.weight))
+        x = self.img_in_post(stoch_in + action_in)
         deter = self.gru(x, state["deter"])
         if not sample:
             return {"deter": deter}
@@ -95,15 +105,17 @@ class RSSM(nn.Module):
 
     def imagine(self, policy, start: dict[str, torch.Tensor], horizon: int
                 ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """Rolls the prior forward from start states [N, ...] with actions from
-        policy(feat [N, F]) -> one-hot [N, A]. Returns states [H+1, N, ...] (index 0 the start)
-        and actions [H+1, N, A], action[t] taken in state t (the last one unused)."""
+        """Rolls the prior forward from start states [N, ...] (samples: exact one-hots) with
+        actions from policy(OneHotFeat [N, F]) -> one-hot [N, A]. Returns states [H+1, N, ...]
+        (index 0 the start) and actions [H+1, N, A], action[t] taken in state t (the last one
+        unused)."""
         state = {k: start[k] for k in ("deter", "stoch", "logits")}
         states, actions = [state], []
         for _ in range(horizon):
-            action = policy(self.feat(state))
+            feat = self.onehot_feat(state)
+            action = policy(feat)
             actions.append(action)
-            state = self.img_step(state, self.img_in_action(action))
+            state = self.img_step(state, self.img_in_action(action), stoch_index=feat.index)
             states.append(state)
         actions.append(torch.zeros_like(actions[-1]))
         return {k: torch.stack([s[k] for s in states]) for k in state}, torch.stack(actions)

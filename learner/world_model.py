@@ -32,12 +32,19 @@ class ScalarHead(nn.Module):
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
         """The predicted value [*]."""
-        out = self.net(feat)
-        return symexp(twohot_mean(out, self.bins)) if self.twohot else out.squeeze(-1)
+        return self.mean(self.net(feat))
 
     def loss(self, feat: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """Per element [*]; targets carry no gradient."""
-        out, target = self.net(feat), target.detach()
+        return self.nll(self.net(feat), target)
+
+    def mean(self, out: torch.Tensor) -> torch.Tensor:
+        """The value [*] that the net's output [*, 1 or K] predicts."""
+        return symexp(twohot_mean(out, self.bins)) if self.twohot else out.squeeze(-1)
+
+    def nll(self, out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """`loss` from the net's output [*, 1 or K]: one forward can serve several targets."""
+        target = target.detach()
         if self.twohot:
             return twohot_loss(out, symlog(target), self.bins)
         return 0.5 * (out.squeeze(-1) - target).pow(2)

@@ -437,7 +437,7 @@ def _equal(a, b) -> bool:
 
 def _ac_losses(ac, wm, start, n, seed=0):
     torch.manual_seed(seed)  # the same imagined actions each call
-    reward = lambda feat, actions: feat[..., 0].sin()
+    reward = lambda feat, actions: feat.deter[:, :, 0].sin()
     actor_loss, critic_loss, metrics = ac.loss(wm, start, torch.ones(n), reward)
     return float(actor_loss.detach()), float(critic_loss.detach()), float(metrics["imagined_return"])
 
