@@ -182,14 +182,14 @@ class Agent(nn.Module):
         wm_loss, wm_metrics, post = self.world_model.loss(batch)
         wm_loss = wm_loss + self._l2("world_model.")
         metrics.update(wm_metrics, world_model_loss=wm_loss,
-                       world_model_grad_norm=self._step("world_model", wm_loss, self.world_model))
+                       world_model_grad_norm=self._step(("world_model", wm_loss, self.world_model))[0])
 
         mask = batch["valid"].bool() if "valid" in batch else torch.ones_like(batch["is_first"]).bool()
         if self.explore is not None:
             loss = self.explore.loss(post, batch["action"].float(), mask & ~batch["is_first"],
                                      self.world_model.rssm.feat)
             metrics.update(ensemble_loss=loss,
-                           ensemble_grad_norm=self._step("ensemble", loss, self.explore))
+                           ensemble_grad_norm=self._step(("ensemble", loss, self.explore))[0])
 
         keep = mask.reshape(-1)
         start = {k: v.detach().flatten(0, 1)[keep] for k, v in post.items()}
@@ -200,11 +200,10 @@ class Agent(nn.Module):
             metrics.update({f"{name}_{k}": v for k, v in ac_metrics.items()})
             metrics[f"{name}_actor_loss"] = actor_loss
             metrics[f"{name}_critic_loss"] = critic_loss
-            metrics[f"{name}_actor_grad_norm"] = self._step(
-                f"{name}_actor", actor_loss + self._l2(f"{name}_behavior.actor."), behavior.actor)
-            metrics[f"{name}_critic_grad_norm"] = self._step(
-                f"{name}_critic", critic_loss + self._l2(f"{name}_behavior.critic."),
-                behavior.critic)
+            metrics[f"{name}_actor_grad_norm"], metrics[f"{name}_critic_grad_norm"] = self._step(
+                (f"{name}_actor", actor_loss + self._l2(f"{name}_behavior.actor."), behavior.actor),
+                (f"{name}_critic", critic_loss + self._l2(f"{name}_behavior.critic."),
+                 behavior.critic))
             behavior.update_slow_critic()
         self.updates += 1
         return {k: float(v.detach()) for k, v in metrics.items()}
@@ -224,21 +223,27 @@ class Agent(nn.Module):
             return [("task", self.task_behavior, mixed)]
         return [("task", self.task_behavior, extrinsic), ("explore", self.explore_behavior, mixed)]
 
-    def _step(self, name: str, loss: torch.Tensor, module: nn.Module) -> torch.Tensor:
-        if not torch.isfinite(loss):  # before the step, so no weight is ever made non-finite
-            raise FloatingPointError(f"non-finite {name} loss at update {int(self.updates)}")
-        optimizer = self.optimizers[name]
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        clip = self.config.world_model.clip if name in ("world_model", "ensemble") \
-            else self.config.behavior.clip
-        norm = nn.utils.clip_grad_norm_(module.parameters(), clip)
-        decay = self.config.model.weight_decay
-        if decay:  # DreamerV2's: w <- (1 - wd) w before the Adam step, not scaled by the lr
-            with torch.no_grad():
-                torch._foreach_mul_([p for p in module.parameters()], 1.0 - decay)
-        optimizer.step()
-        return norm
+    def _step(self, *parts: tuple[str, torch.Tensor, nn.Module]) -> list[torch.Tensor]:
+        """(optimiser name, loss, module) for modules with disjoint parameters whose losses
+        depend on no other part's parameters: one backward pass through the sum (each module's
+        gradients are those of its own loss), then each module's clip and step; the norms."""
+        for name, loss, _ in parts:  # before any step, so no weight is ever made non-finite
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"non-finite {name} loss at update {int(self.updates)}")
+        for name, _, _ in parts:
+            self.optimizers[name].zero_grad(set_to_none=True)
+        sum(loss for _, loss, _ in parts).backward()
+        norms = []
+        for name, _, module in parts:
+            clip = self.config.world_model.clip if name in ("world_model", "ensemble") \
+                else self.config.behavior.clip
+            norms.append(nn.utils.clip_grad_norm_(module.parameters(), clip))
+            decay = self.config.model.weight_decay
+            if decay:  # DreamerV2's: w <- (1 - wd) w before the Adam step, not scaled by the lr
+                with torch.no_grad():
+                    torch._foreach_mul_([p for p in module.parameters()], 1.0 - decay)
+            self.optimizers[name].step()
+        return norms
 
     # ----- the task-aware L2 baseline
 
