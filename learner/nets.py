@@ -8,6 +8,7 @@ Observation kinds (`obs_kind`), decided by shape and dtype, never by environment
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 from torch import nn
@@ -70,60 +71,58 @@ def copy_weights(module: nn.Module, state: dict[str, torch.Tensor]) -> None:
             tensor.copy_(state[name])
 
 
+# Below this many rows a product with the dense one-hot is faster than summing columns (one
+# thread: 64 rows 0.13 vs 0.24 ms; 1024 rows 5.4 vs 1.3 ms, at the tiny model's sizes).
+GATHER_MIN_ROWS = 256
+
+
 @dataclass(frozen=True)
 class OneHotFeat:
-    """Model features [deter, stoch] [*, D + S*C] of states whose stoch is exactly one-hot
-    (imagined states, detached posterior samples), kept as deter [*, D] and each group's class
-    as a flat column index [*, S] (s * C + c). A `FeatLinear` adds S weight columns instead of
-    multiplying S*C mostly-zero inputs (1024 of the tiny model's 1152): the same sum, rounded
-    in another order. Slicing works on the leading dims; `dense()` builds the tensor."""
+    """Model features [deter, stoch] [*, D + S*C] of states whose stoch [*, S, C] is exactly
+    one-hot (imagined states, detached posterior samples). A product with them that needs no
+    gradient for the weight (`gathers`) sums the S weight columns the one-hots pick instead of
+    multiplying by S*C mostly-zero inputs (1024 of the tiny model's 1152): the same sum, rounded
+    in another order. Slicing works on the first dim; `dense()` is the tensor."""
 
     deter: torch.Tensor
-    index: torch.Tensor
-    width: int  # S*C
+    stoch: torch.Tensor
 
     def __getitem__(self, key: int | slice) -> "OneHotFeat":
-        if not isinstance(key, (int, slice)):  # feat[..., 0] would slice index, not features
+        if not isinstance(key, (int, slice)):  # feat[..., 0] would slice stoch, not features
             raise TypeError(f"OneHotFeat: index the first dim only, got {key!r}")
-        return OneHotFeat(self.deter[key], self.index[key], self.width)
+        return OneHotFeat(self.deter[key], self.stoch[key])
 
     @property
     def shape(self) -> torch.Size:
-        return torch.Size((*self.deter.shape[:-1], self.deter.shape[-1] + self.width))
+        groups, classes = self.stoch.shape[-2:]
+        return torch.Size((*self.deter.shape[:-1], self.deter.shape[-1] + groups * classes))
 
     @property
     def device(self) -> torch.device:
         return self.deter.device
 
+    @cached_property
+    def index(self) -> torch.Tensor:
+        """The column of each group's one [*, S]: s * C + c."""
+        groups, classes = self.stoch.shape[-2:]
+        offsets = torch.arange(groups, device=self.stoch.device) * classes
+        return self.stoch.argmax(-1) + offsets
+
     def dense(self) -> torch.Tensor:
-        onehot = self.deter.new_zeros(*self.index.shape[:-1], self.width)
-        return torch.cat([self.deter, onehot.scatter_(-1, self.index, 1.0)], -1)
+        return torch.cat([self.deter, self.stoch.flatten(-2)], -1)
 
-
-class _ColumnSum(torch.autograd.Function):
-    """embedding_bag's sum of rows, whose backward adds the gradient into each group's rows
-    with index_add_: 2x faster on the CPU than embedding_bag's sort-based backward."""
-
-    @staticmethod
-    def forward(ctx, flat: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
-        ctx.save_for_backward(flat)
-        ctx.rows = table.shape[0]
-        return F.embedding_bag(flat, table, mode="sum")
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor):
-        (flat,) = ctx.saved_tensors
-        grad_table = grad.new_zeros(ctx.rows, grad.shape[-1])
-        for group in range(flat.shape[1]):
-            grad_table.index_add_(0, flat[:, group], grad)
-        return None, grad_table
+    def gathers(self, weight: torch.Tensor) -> bool:
+        """Whether a product with `weight` sums columns: without a gradient for it (embedding_bag's
+        backward is slower than a matmul's) and from GATHER_MIN_ROWS rows."""
+        return (not (torch.is_grad_enabled() and weight.requires_grad)
+                and self.deter[..., 0].numel() >= GATHER_MIN_ROWS)
 
 
 def onehot_linear(index: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """x @ weight.T for x [*, I] one-hot at the columns index [*, S] (S ones per row): the sum
     of those columns of weight [O, I], [*, O]."""
     flat = index.reshape(-1, index.shape[-1])
-    out = _ColumnSum.apply(flat, weight.t().contiguous())
+    out = F.embedding_bag(flat, weight.t().contiguous(), mode="sum")
     return out.reshape(*index.shape[:-1], weight.shape[0])
 
 
@@ -131,11 +130,13 @@ class FeatLinear(nn.Linear):
     """nn.Linear that also takes `OneHotFeat` (the first layer of every MLP)."""
 
     def forward(self, x):
-        if isinstance(x, OneHotFeat):
-            deter = x.deter.shape[-1]
-            return (F.linear(x.deter, self.weight[:, :deter], self.bias)
-                    + onehot_linear(x.index, self.weight[:, deter:]))
-        return super().forward(x)
+        if not isinstance(x, OneHotFeat):
+            return super().forward(x)
+        if not x.gathers(self.weight):
+            return super().forward(x.dense())
+        deter = x.deter.shape[-1]
+        return (F.linear(x.deter, self.weight[:, :deter], self.bias)
+                + onehot_linear(x.index, self.weight[:, deter:]))
 
 
 def dense(inp: int, out: int, norm: bool, act: str) -> nn.Sequential:

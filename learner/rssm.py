@@ -33,7 +33,6 @@ class RSSM(nn.Module):
         self.obs_embed = nn.Linear(embed_dim, u, bias=not norm)
         self.obs_post = nn.Sequential(*([nn.LayerNorm(u)] if norm else []), ACTIVATIONS[act](),
                                       nn.Linear(u, s * c))
-        self.register_buffer("group_offsets", torch.arange(s) * c, persistent=False)
 
     @property
     def feat_dim(self) -> int:
@@ -49,23 +48,24 @@ class RSSM(nn.Module):
     def feat(state: dict[str, torch.Tensor]) -> torch.Tensor:
         return torch.cat([state["deter"], state["stoch"].flatten(-2)], -1)
 
-    def onehot_feat(self, state: dict[str, torch.Tensor]) -> OneHotFeat:
+    @staticmethod
+    def onehot_feat(state: dict[str, torch.Tensor]) -> OneHotFeat:
         """feat(state) as OneHotFeat; only for states whose stoch is an exact one-hot (samples
         without a gradient path: imagined states, detached posteriors)."""
-        index = state["stoch"].argmax(-1) + self.group_offsets
-        return OneHotFeat(state["deter"], index, self.stoch * self.classes)
+        return OneHotFeat(state["deter"], state["stoch"])
 
     def _latent(self, logits: torch.Tensor) -> dict[str, torch.Tensor]:
         logits = unimix(logits.unflatten(-1, (self.stoch, self.classes)), self.mix)
         return {"stoch": sample_straight_through(logits), "logits": logits}
 
     def img_step(self, state: dict, action_in: torch.Tensor, sample: bool = True,
-                 stoch_index: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                 feat: OneHotFeat | None = None) -> dict[str, torch.Tensor]:
         """Prior of the next state; `action_in` is img_in_action(action), [*, U]. Without
         `sample` only deter is computed: when a posterior follows, the prior's sample is unused.
-        `stoch_index` (OneHotFeat.index of the state) replaces the one-hot stoch's product."""
-        stoch_in = (self.img_in_stoch(state["stoch"].flatten(-2)) if stoch_index is None
-                    else onehot_linear(stoch_index, self.img_in_stoch.weight))
+        `feat`, the state's OneHotFeat, may sum the stoch input's columns (`gathers`)."""
+        weight = self.img_in_stoch.weight
+        stoch_in = (onehot_linear(feat.index, weight) if feat is not None and feat.gathers(weight)
+                    else self.img_in_stoch(state["stoch"].flatten(-2)))
         x = self.img_in_post(stoch_in + action_in)
         deter = self.gru(x, state["deter"])
         if not sample:
@@ -115,7 +115,7 @@ class RSSM(nn.Module):
             feat = self.onehot_feat(state)
             action = policy(feat)
             actions.append(action)
-            state = self.img_step(state, self.img_in_action(action), stoch_index=feat.index)
+            state = self.img_step(state, self.img_in_action(action), feat=feat)
             states.append(state)
         actions.append(torch.zeros_like(actions[-1]))
         return {k: torch.stack([s[k] for s in states]) for k in state}, torch.stack(actions)

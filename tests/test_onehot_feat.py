@@ -12,32 +12,35 @@ import torch
 from torch.nn import functional as F
 
 from learner.maths import imagined_targets, percentile_scale
-from learner.nets import FeatLinear, OneHotFeat, mlp
-from tests.test_learner_model import imagination_setup
+from learner.nets import GATHER_MIN_ROWS, FeatLinear, OneHotFeat, mlp
+from tests.test_learner_model import make_agent, make_batch
 
 S, C, D = 4, 5, 3
+ROWS = GATHER_MIN_ROWS + 10
 
 
-def _onehot_feat(seed: int, lead=(6,)) -> tuple[OneHotFeat, torch.Tensor]:
+def _onehot_feat(seed: int, lead=(ROWS,)) -> tuple[OneHotFeat, torch.Tensor]:
     gen = torch.Generator().manual_seed(seed)
     deter = torch.randn(*lead, D, generator=gen)
-    classes = torch.randint(0, C, (*lead, S), generator=gen)
-    dense = torch.cat([deter, F.one_hot(classes, C).float().flatten(-2)], -1)
-    return OneHotFeat(deter, classes + torch.arange(S) * C, S * C), dense
+    stoch = F.one_hot(torch.randint(0, C, (*lead, S), generator=gen), C).float()
+    return OneHotFeat(deter, stoch), torch.cat([deter, stoch.flatten(-2)], -1)
 
 
-def test_feat_linear_equals_the_dense_product_and_its_gradient():
-    feat, dense = _onehot_feat(0, lead=(2, 6))
+def test_feat_linear_sums_columns_without_a_gradient_and_multiplies_with_one():
+    feat, dense = _onehot_feat(0, lead=(2, ROWS // 2 + 1))
     torch.manual_seed(0)
     layer = FeatLinear(D + S * C, 7)
-    assert torch.equal(feat.dense(), dense)
-    assert feat.shape == dense.shape
-    sparse_out = layer(feat)
-    torch.testing.assert_close(sparse_out, layer(dense))
-    weights = torch.randn(2, 6, 7)
-    (sparse_grad,) = torch.autograd.grad((sparse_out * weights).sum(), layer.weight)
-    (dense_grad,) = torch.autograd.grad((layer(dense) * weights).sum(), layer.weight)
-    torch.testing.assert_close(sparse_grad, dense_grad)
+    assert torch.equal(feat.dense(), dense) and feat.shape == dense.shape
+    assert torch.equal(feat.index, (feat.stoch.argmax(-1) + torch.arange(S) * C))
+    with torch.no_grad():
+        assert feat.gathers(layer.weight)
+        torch.testing.assert_close(layer(feat), layer(dense))
+        assert not torch.equal(layer(feat), layer(dense))  # the other order: not bitwise
+        small = feat[0][:GATHER_MIN_ROWS - 1]
+        assert not small.gathers(layer.weight)
+        assert torch.equal(layer(small), layer(small.dense()))
+    assert not feat.gathers(layer.weight)  # a gradient wanted: the dense product
+    assert torch.equal(layer(feat), layer(dense))
     torch.testing.assert_close(feat[1:].dense(), dense[1:])
 
 
@@ -46,13 +49,25 @@ def test_every_mlp_takes_onehot_feat():
     for layers in (0, 2):
         torch.manual_seed(0)
         net = mlp(D + S * C, 3, 8, layers, norm=True, act="silu")
-        torch.testing.assert_close(net(feat), net(dense))
+        with torch.no_grad():
+            torch.testing.assert_close(net(feat), net(dense))
 
 
 def test_onehot_feat_refuses_indexing_past_the_first_dim():
     feat, _ = _onehot_feat(2, lead=(2, 6))
     with pytest.raises(TypeError, match="first dim"):
         feat[..., 0]
+
+
+def imagination_setup(algo):
+    """(world model, task actor-critic, start states [N, ...], N) from posteriors of a batch
+    with enough valid steps for the imagined products to sum columns."""
+    agent = make_agent("vector", algo)
+    with torch.no_grad():
+        _, _, post = agent.world_model.loss(make_batch(b=8, t=40))
+    start = {k: v.flatten(0, 1) for k, v in post.items()}
+    assert start["deter"].shape[0] >= GATHER_MIN_ROWS
+    return agent.world_model, agent.task_behavior, start, start["deter"].shape[0]
 
 
 def test_imagination_feeds_the_policy_the_dense_features():
