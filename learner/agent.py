@@ -125,7 +125,9 @@ def sequence_starts(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 
 def _adam(params, lr: float, eps: float) -> torch.optim.Adam:
-    return torch.optim.Adam(params, lr=lr, eps=eps)
+    # foreach: one call per step for all tensors, also on the CPU (torch's default there is a
+    # Python loop per tensor); the same arithmetic, bit for bit.
+    return torch.optim.Adam(params, lr=lr, eps=eps, foreach=True)
 
 
 class Agent(nn.Module):
@@ -237,7 +239,7 @@ class Agent(nn.Module):
         for name, _, module in parts:
             clip = self.config.world_model.clip if name in ("world_model", "ensemble") \
                 else self.config.behavior.clip
-            norms.append(nn.utils.clip_grad_norm_(module.parameters(), clip))
+            norms.append(nn.utils.clip_grad_norm_(module.parameters(), clip, foreach=True))
             decay = self.config.model.weight_decay
             if decay:  # DreamerV2's: w <- (1 - wd) w before the Adam step, not scaled by the lr
                 with torch.no_grad():
