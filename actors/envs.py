@@ -9,7 +9,7 @@ NLE (MiniHack) environments are not thread-safe: give every worker thread its ow
 """
 
 import re
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -60,26 +60,45 @@ def _is_image(space: gym.Space) -> bool:
     return isinstance(space, gym.spaces.Box) and space.dtype == np.uint8 and len(space.shape) == 3
 
 
-def _build(task: str, obs_mode: str) -> tuple[gym.Env, Callable[[object], np.ndarray], str | None]:
-    """The raw Gymnasium env, the function turning its observation into ours, and the dict key
-    of that observation (None when it is not a dict)."""
+PIXELS = gym.spaces.Box(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
+# MiniHack's symbolic view: the character and colour of each cell of the 9 x 9 crop around the
+# agent, what a player sees. Its glyph ids would need a 5976-value embedding and decoder;
+# NetHack's default symbols are ASCII, its colours 16.
+MINIHACK_SYMBOLIC = gym.spaces.Box(0, np.broadcast_to(np.array([127, 15], np.uint8), (9, 9, 2)),
+                                   (9, 9, 2), np.uint8)
+
+
+def _minigrid_symbolic() -> gym.spaces.Box:
+    """Minigrid's 7 x 7 x (object, colour, state) ids: bounded by its own tables (its space
+    says 255)."""
+    from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX, STATE_TO_IDX
+
+    high = np.array([max(t.values()) for t in (OBJECT_TO_IDX, COLOR_TO_IDX, STATE_TO_IDX)], np.uint8)
+    return gym.spaces.Box(0, np.broadcast_to(high, (7, 7, 3)), (7, 7, 3), np.uint8)
+
+
+def _build(task: str, obs_mode: str) -> tuple[gym.Env, Callable[[object], np.ndarray], gym.spaces.Box]:
+    """The raw Gymnasium env, the function turning its observation into ours, and the space of
+    ours (integer grids: their true value bounds)."""
     if task.startswith("MiniHack-"):
         import minihack  # noqa: F401  (registers the MiniHack ids)
 
-        key = "pixel_crop" if obs_mode == "pixels" else "glyphs_crop"
+        keys = ("pixel_crop",) if obs_mode == "pixels" else ("chars_crop", "colors_crop")
         env = gym.make(
-            task, observation_keys=(key,), reward_win=1, reward_lose=0,
+            task, observation_keys=keys, reward_win=1, reward_lose=0,
             penalty_step=-0.001, character="mon-hum-neu-mal",
         )
-        return env, (lambda o: _resize(o[key])) if obs_mode == "pixels" else (lambda o: o[key]), key
+        if obs_mode == "pixels":
+            return env, lambda o: _resize(o["pixel_crop"]), PIXELS
+        return env, lambda o: np.stack([o["chars_crop"], o["colors_crop"]], -1), MINIHACK_SYMBOLIC
     if task.startswith("MiniGrid-"):
         import minigrid  # noqa: F401  (registers the MiniGrid ids)
         from minigrid.wrappers import RGBImgPartialObsWrapper
 
         env = _custom_minigrid(task) or gym.make(task)
         if obs_mode == "pixels":
-            return RGBImgPartialObsWrapper(env, tile_size=8), lambda o: _resize(o["image"]), "image"
-        return env, lambda o: o["image"], "image"
+            return RGBImgPartialObsWrapper(env, tile_size=8), lambda o: _resize(o["image"]), PIXELS
+        return env, lambda o: o["image"], _minigrid_symbolic()
     try:
         env = gym.make(task, render_mode="rgb_array" if obs_mode == "pixels" else None)
     except gym.error.Error as error:
@@ -88,10 +107,10 @@ def _build(task: str, obs_mode: str) -> tuple[gym.Env, Callable[[object], np.nda
         if not isinstance(env.observation_space, gym.spaces.Box):
             env.close()
             raise ValueError(f"obs_mode: 'symbolic' needs a Box observation, {task!r} has {env.observation_space}")
-        return env, np.asarray, None
+        return env, np.asarray, env.observation_space
     if _is_image(env.observation_space):
-        return env, _resize, None
-    return env, lambda _: _resize(env.render()), None
+        return env, _resize, PIXELS
+    return env, lambda _: _resize(env.render()), PIXELS
 
 
 class DreamerEnv:
@@ -108,7 +127,7 @@ class DreamerEnv:
         if not isinstance(time_limit, int) or time_limit < 1:
             raise ValueError(f"time_limit: must be a positive int, got {time_limit!r}")
         self.task, self.obs_mode, self.time_limit = task, obs_mode, time_limit
-        self._env, self._convert, self._obs_key = _build(task, obs_mode)
+        self._env, self._convert, self._space = _build(task, obs_mode)
         if not isinstance(self._env.action_space, gym.spaces.Discrete):
             self._env.close()
             raise ValueError(f"task: {task!r} has no discrete action space")
@@ -121,11 +140,14 @@ class DreamerEnv:
     @property
     def obs_space(self) -> tuple[tuple[int, ...], str]:
         """(shape, dtype name) of `obs`."""
-        if self.obs_mode == "pixels":
-            return (IMAGE_SIZE, IMAGE_SIZE, 3), "uint8"
-        space = self._env.observation_space
-        space = space if self._obs_key is None else space[self._obs_key]
-        return tuple(space.shape), np.dtype(space.dtype).name
+        return tuple(self._space.shape), np.dtype(self._space.dtype).name
+
+    @property
+    def obs_values(self) -> int | None:
+        """Integer observations (grids) take values 0 .. obs_values - 1; None for others."""
+        if self.obs_mode == "pixels" or not np.issubdtype(self._space.dtype, np.integer):
+            return None
+        return int(np.max(self._space.high)) + 1
 
     def _seed_env(self, seed: int) -> int | None:
         """NLE ignores reset(seed=...): its RNGs are seeded for the next reset via seed()."""
@@ -177,16 +199,23 @@ def make_env(task: str, obs_mode: str = "pixels", time_limit: int = 100,
     return DreamerEnv(task, obs_mode, time_limit, seed, action_dim)
 
 
-def sequence_spec(tasks: list[str], obs_mode: str = "pixels") -> tuple[tuple, str, int]:
-    """(obs shape, obs dtype, action count) that every task of a sequence shares: one
-    observation space, and the largest action count (see DreamerEnv). Errors name the task."""
+class SequenceSpec(NamedTuple):
+    obs_shape: tuple[int, ...]
+    obs_dtype: str
+    action_dim: int
+    obs_values: int | None  # integer observations: the most values a cell takes (DreamerEnv)
+
+
+def sequence_spec(tasks: list[str], obs_mode: str = "pixels") -> SequenceSpec:
+    """What every task of a sequence shares: one observation space, and the largest action
+    count (see DreamerEnv) and cell value count. Errors name the task."""
     specs = {}
     for task in dict.fromkeys(tasks):
         try:
             env = make_env(task, obs_mode)
         except gym.error.Error as e:
             raise ValueError(f"run.tasks: {task!r} cannot be made: {e}") from None
-        specs[task] = (*env.obs_space, env.native_actions)
+        specs[task] = (*env.obs_space, env.native_actions, env.obs_values)
         env.close()
     spaces = {spec[:2] for spec in specs.values()}
     if len(spaces) > 1:
@@ -194,7 +223,9 @@ def sequence_spec(tasks: list[str], obs_mode: str = "pixels") -> tuple[tuple, st
         raise ValueError(f"run.tasks: the tasks' {obs_mode} observations differ ({shown}); "
                          "one agent needs one observation space")
     shape, dtype = spaces.pop()
-    return shape, dtype, max(spec[2] for spec in specs.values())
+    values = [spec[3] for spec in specs.values() if spec[3] is not None]
+    return SequenceSpec(shape, dtype, max(spec[2] for spec in specs.values()),
+                        max(values) if values else None)
 
 
 def collect(env: DreamerEnv, policy_fn: Callable[[dict], int], seed: int | None = None) -> dict[str, np.ndarray]:

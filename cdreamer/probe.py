@@ -73,7 +73,7 @@ def probe(run_dirs: list[Path], episodes: int = 10, seed: int = 0) -> list[dict]
                 raise ValueError(f"RUN_DIR: {run_dir}'s {key} ({mine}) differs from {runs[0][0]}'s "
                                  f"({theirs}); probe runs of one sequence and model together")
     torch.manual_seed(seed)
-    shape, dtype, action_dim = sequence_spec(expand_tasks(first.run.tasks), first.run.obs_mode)
+    shape, dtype, action_dim, _ = sequence_spec(expand_tasks(first.run.tasks), first.run.obs_mode)
     data = probe_episodes(first, action_dim, episodes, seed)
     rows = []
     for run_dir, config, checkpoint in runs:

@@ -86,7 +86,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error(f"--strategies: {unknown or 'repeated names'} in {args.strategies}; "
                      f"choose distinct ones from {sorted(ADMISSIONS)}")
     try:
-        args.action_dim = sequence_spec(args.tasks, args.obs_mode)[2]
+        args.action_dim = sequence_spec(args.tasks, args.obs_mode).action_dim
     except ValueError as e:
         parser.error(f"--tasks: {str(e).removeprefix('run.tasks: ')}")
     return args

@@ -33,7 +33,7 @@ import yaml
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy, PlacementGroupSchedulingStrategy
 from tqdm import tqdm
 
-from actors.envs import sequence_spec
+from actors.envs import SequenceSpec, sequence_spec
 from actors.evaluator import RemoteEvaluator
 from actors.schedule import TaskSchedule, from_config
 from actors.worker import RemoteEnvWorker
@@ -88,12 +88,21 @@ def check(config: Config) -> TaskSchedule:
     return schedule
 
 
+def check_spec(config: Config, spec: SequenceSpec) -> SequenceSpec:
+    """Raises ValueError when the model cannot take the tasks' observations."""
+    if spec.obs_values is not None and spec.obs_values > config.model.grid_values:
+        raise ValueError(f"model.grid_values: {config.model.grid_values}, but the tasks' "
+                         f"{config.run.obs_mode} observations take {spec.obs_values} values per "
+                         f"cell; set --set model.grid_values={spec.obs_values}")
+    return spec
+
+
 class Run:
-    def __init__(self, run_dir: Path, config: Config):
+    def __init__(self, run_dir: Path, config: Config, spec: SequenceSpec | None = None):
         self.dir, self.config = Path(run_dir), config
         self.schedule = check(config)
-        self.obs_shape, self.obs_dtype, self.action_dim = sequence_spec(
-            list(self.schedule.tasks), config.run.obs_mode)
+        spec = spec or sequence_spec(list(self.schedule.tasks), config.run.obs_mode)
+        self.action_dim = check_spec(config, spec).action_dim
         self.settings = json.loads((self.dir / "run.json").read_text())
         self.server: subprocess.Popen | None = None
         self.replay: ReplayClient | None = None
@@ -108,13 +117,14 @@ class Run:
             raise ValueError(f"--run-dir: {run_dir} already holds a run; continue it with "
                              f"`cdreamer resume {run_dir}` or choose another directory")
         schedule = check(config)
+        spec = check_spec(config, sequence_spec(list(schedule.tasks), config.run.obs_mode))
         if replay_address is not None:
             _probe(replay_address, token).close()
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.yaml").write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
         (run_dir / "run.json").write_text(json.dumps({"replay_address": replay_address,
                                                       "token": token}))
-        run = cls(run_dir, config)
+        run = cls(run_dir, config, spec)
         phases = schedule.phases
         with RunLog(run_dir) as records:
             records.write({"kind": "run", "method": method_label(config), "seed": config.seed,

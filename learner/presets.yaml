@@ -24,7 +24,7 @@ defaults:
     hidden: 1024           # RSSM hidden width (DreamerV2's rssm.hidden; the size presets set their dense width)
     embed: 1024            # symbolic encoder output size
     grid_embed: 16         # embedding size per categorical grid cell value
-    grid_values: 16        # grid cell values are 0 .. grid_values-1 (Minigrid ids are < 11)
+    grid_values: 16        # grid cell values are 0 .. grid_values-1 (Minigrid ids < 11, MiniHack chars < 128)
     norm: true             # LayerNorm in MLPs and CNNs
     act: elu               # elu | silu
     unimix: 0.0            # uniform mix of the latent categoricals
@@ -232,8 +232,9 @@ minigrid3-cpu:
         time_limit: 250}
   replay: {capacity_steps: 20000, prefill: 1000, fsync: false}
   eval: {every: 5000, episodes: 10}
-minihack4-cpu:
+minihack4-cpu:  # symbolic MiniHack: 9 x 9 crops of (character < 128, colour < 16)
   presets: [tiny]
+  model: {grid_values: 128}
   behavior: {actor_lr: 1.0e-4, critic_lr: 1.0e-4}
   run: {tasks: [minihack4], steps_per_task: [30000], obs_mode: symbolic, envs_per_actor: 2}
   replay: {capacity_steps: 100000, prefill: 2000, fsync: false}

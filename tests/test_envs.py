@@ -10,7 +10,7 @@ SHAPES = {
     ("minigrid", "pixels"): ((64, 64, 3), "uint8"),
     ("minigrid", "symbolic"): ((7, 7, 3), "uint8"),
     ("minihack", "pixels"): ((64, 64, 3), "uint8"),
-    ("minihack", "symbolic"): ((9, 9), "int16"),
+    ("minihack", "symbolic"): ((9, 9, 2), "uint8"),  # (character, colour) per cell
 }
 
 
@@ -43,6 +43,8 @@ def test_suite_tasks_build(suite, task, actions, time_limit, obs_mode):
     assert env.num_actions == actions and env.obs_space == (shape, dtype)
     episode = collect(env, random_policy(actions), seed=0)
     assert episode["obs"].shape[1:] == shape and episode["obs"].dtype == dtype
+    if obs_mode == "symbolic":  # within the value bounds the model is sized from
+        assert episode["obs"].max() < env.obs_values == (11 if suite == "minigrid" else 128)
     check_layout(episode, actions)
     if "DoorKey" in task:
         assert env._env.unwrapped.width == (9 if task == "MiniGrid-DoorKey-9x9" else 8)
@@ -52,7 +54,7 @@ def test_suite_tasks_build(suite, task, actions, time_limit, obs_mode):
 def test_minihack8_all_build():
     for task in TASK_SEQUENCES["minihack8"]:
         env = make_env(task, "symbolic")
-        assert env.num_actions == 8 and env.reset(seed=1)["obs"].shape == (9, 9)
+        assert env.num_actions == 8 and env.reset(seed=1)["obs"].shape == (9, 9, 2)
         env.close()
 
 
@@ -103,8 +105,8 @@ def test_construction_seed_applies_to_first_reset():
 
 
 def test_sequence_spec_and_action_wrapping():
-    assert sequence_spec(TASK_SEQUENCES["minigrid3"], "symbolic") == ((7, 7, 3), "uint8", 7)
-    assert sequence_spec(["MiniGrid-DoorKey-8x8-v0", "MiniHack-River-v0"]) == ((64, 64, 3), "uint8", 8)
+    assert sequence_spec(TASK_SEQUENCES["minigrid3"], "symbolic") == ((7, 7, 3), "uint8", 7, 11)
+    assert sequence_spec(["MiniGrid-DoorKey-8x8-v0", "MiniHack-River-v0"]) == ((64, 64, 3), "uint8", 8, None)
     with pytest.raises(ValueError, match="run.tasks: the tasks' symbolic observations differ"):
         sequence_spec(["MiniGrid-DoorKey-8x8-v0", "MiniHack-River-v0"], "symbolic")
     with pytest.raises(ValueError, match="run.tasks: 'MiniGrid-Nope-v0' cannot be made"):

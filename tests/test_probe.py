@@ -115,6 +115,6 @@ def test_bad_run_dirs_are_one_clear_error(tmp_path):
 
 def test_a_run_on_a_named_sequence_is_probed_on_its_tasks():
     cfg = load(["minigrid3-cpu"], ["run.tasks=[minigrid3]", "run.time_limit=20"])
-    _, _, action_dim = sequence_spec(expand_tasks(["minigrid3"]), "symbolic")
+    action_dim = sequence_spec(expand_tasks(["minigrid3"]), "symbolic").action_dim
     episodes = probe_episodes(cfg, action_dim, episodes=1, seed=0)
     assert list(episodes) == expand_tasks(["minigrid3"]) and len(expand_tasks(["minigrid3"])) == 3

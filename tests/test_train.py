@@ -256,6 +256,8 @@ def test_bad_config_and_unreachable_replay_server_are_one_clear_message(tmp_path
         (["--preset", "minigrid3-cpu", "clear", "--set", "replay.sampling=uncertainty"],
          "Plan2Explore's scores, which clear has not"),
         (["--set", "device=cuda"], "device: cuda needs run.learner_gpus > 0"),
+        (["--preset", "minihack4-cpu", "--set", "model.grid_values=16"],
+         "model.grid_values: 16, but the tasks' symbolic observations take 128 values"),
         (["--log-level", "loud"], "--log-level"),
         (["--replay-address", "127.0.0.1:9"], "replay server at 127.0.0.1:9 unreachable"),
     ]:
@@ -265,6 +267,7 @@ def test_bad_config_and_unreachable_replay_server_are_one_clear_message(tmp_path
         assert result.returncode != 0 and message in result.stderr, result.stderr
         assert "Traceback" not in result.stderr
         assert not (tmp_path / "run" / "metrics.jsonl").exists()  # nothing was started
+        assert not (tmp_path / "run" / "config.yaml").exists(), args  # nor written
 
 
 def test_a_replay_server_that_dies_mid_run_ends_it_in_one_line_with_a_failed_record(tmp_path):
