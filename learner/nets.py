@@ -2,7 +2,7 @@
 
 Observation kinds (`obs_kind`), decided by shape and dtype, never by environment name:
     image     uint8 [H, W, C], H and W multiples of 16 (64x64x3 pixels): CNN
-    grid      integer [...] (Minigrid's 7x7x3, MiniHack glyph crops): embedding per cell, MLP
+    grid      integer [...] (Minigrid's 7x7x3, MiniHack's character/colour crops): embedding per cell, MLP
     vector    float [D]: MLP on symlog(x)
 """
 
