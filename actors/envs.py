@@ -9,6 +9,9 @@ NLE (MiniHack) environments are not thread-safe: give every worker thread its ow
 """
 
 import re
+import shutil
+import tempfile
+from pathlib import Path
 from typing import Callable, NamedTuple
 
 import gymnasium as gym
@@ -226,6 +229,17 @@ def sequence_spec(tasks: list[str], obs_mode: str = "pixels") -> SequenceSpec:
     values = [spec[3] for spec in specs.values() if spec[3] is not None]
     return SequenceSpec(shape, dtype, max(spec[2] for spec in specs.values()),
                         max(values) if values else None)
+
+
+def private_tempdir(name: str) -> Path:
+    """Points this process's temporary files at a fresh gettempdir()/name, removing what a
+    killed process of the same name left there: NLE keeps per-env files in temporary
+    directories that only `close()` removes. For Ray actors, which may be killed and restarted."""
+    path = Path(tempfile.gettempdir()) / name
+    shutil.rmtree(path, ignore_errors=True)
+    path.mkdir(parents=True)
+    tempfile.tempdir = str(path)
+    return path
 
 
 def collect(env: DreamerEnv, policy_fn: Callable[[dict], int], seed: int | None = None) -> dict[str, np.ndarray]:

@@ -11,13 +11,14 @@ but IMPALA, which keeps none.
 """
 
 import os
+import shutil
 from collections import defaultdict
 
 import numpy as np
 import ray
 import torch
 
-from actors.envs import make_env
+from actors.envs import make_env, private_tempdir
 from actors.unrolls import Unrolls
 from learner.agents import make_agent
 from learner.config import IMPALA_ALGOS, QUEUE_TABLE, Config
@@ -27,8 +28,11 @@ from replay_server.client import ReplayClient
 class EnvWorker:
     def __init__(self, task: str, config: dict, replay_address: str, num_envs: int = 2,
                  obs_mode: str = "symbolic", time_limit: int = 100, action_dim: int | None = None,
-                 seed: int = 0, token: str | None = None, score_episodes: bool = False):
+                 seed: int = 0, token: str | None = None, score_episodes: bool = False,
+                 tempdir: str | None = None):
+        """`tempdir`: a name for this worker's own temporary directory (`private_tempdir`)."""
         torch.set_num_threads(1)
+        self.tempdir = private_tempdir(tempdir) if tempdir else None
         torch.manual_seed(seed)  # its initial policy, latent samples and actions
         self.seed, self.obs_mode, self.time_limit = seed, obs_mode, time_limit
         self.rng = np.random.default_rng(seed)
@@ -135,6 +139,8 @@ class EnvWorker:
         for env in self.envs:
             env.close()
         self.replay.close()
+        if self.tempdir:
+            shutil.rmtree(self.tempdir, ignore_errors=True)
 
 
 RemoteEnvWorker = ray.remote(EnvWorker)

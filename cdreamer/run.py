@@ -21,6 +21,7 @@
   acting and learning no longer overlapping.
 """
 
+import hashlib
 import json
 import logging
 import subprocess
@@ -104,6 +105,10 @@ class Run:
         spec = spec or sequence_spec(list(self.schedule.tasks), config.run.obs_mode)
         self.action_dim = check_spec(config, spec).action_dim
         self.settings = json.loads((self.dir / "run.json").read_text())
+        # The actors' temporary directories, named after the run so that a restarted actor
+        # removes what its killed predecessor left (actors.envs.private_tempdir).
+        key = hashlib.sha1(str(self.dir.resolve()).encode()).hexdigest()[:12]
+        self.tempdir_prefix = f"cdreamer-{key}"
         self.server: subprocess.Popen | None = None
         self.replay: ReplayClient | None = None
         self.log: RunLog | None = None
@@ -157,7 +162,8 @@ class Run:
             scheduling_strategy=bundle_strategy(1 + i if run.actor_cpus else -1)).remote(
                 task, config, address, num_envs=run.envs_per_actor, obs_mode=run.obs_mode,
                 time_limit=run.time_limit, action_dim=self.action_dim, seed=cfg.seed * 100 + i,
-                token=token, score_episodes=cfg.replay.sampling == "uncertainty")
+                token=token, score_episodes=cfg.replay.sampling == "uncertainty",
+                tempdir=f"{self.tempdir_prefix}-worker{i}")
             for i in range(run.actors)]
         # In the sweep trial's bundle for it, or on this node (checkpoints go to the run dir).
         here = bundle_strategy(0) or NodeAffinitySchedulingStrategy(
@@ -168,7 +174,7 @@ class Run:
                 threads=max(1, int(run.learner_cpus)))
         self.evaluator = RemoteEvaluator.options(num_cpus=0).remote(
             list(self.schedule.tasks), config, run.obs_mode, run.time_limit, self.action_dim,
-            cfg.eval.episodes, cfg.seed)
+            cfg.eval.episodes, cfg.seed, tempdir=f"{self.tempdir_prefix}-eval")
         # The phase is announced again at every start: a kill may have cut a boundary short.
         self.learner_done = None if run.lockstep else self.learner.run.remote(phase=self.phase)
         evals = complete_points(read_records(self.log.path), len(set(self.schedule.tasks)))
