@@ -1,6 +1,7 @@
-"""The CPU-scale presets (minigrid3-cpu, minihack4-cpu) end to end: `cdreamer train --preset P`
-with real Ray (2 CPUs), replay server, actor workers, learner and evaluator, the preset's model
-and observations unchanged, the budget cut to a few hundred steps per task."""
+"""`minihack4-cpu` end to end: `cdreamer train --preset minihack4-cpu` with real Ray (2 CPUs),
+replay server, actor workers, learner and evaluator, the preset's model and observations
+unchanged, the budget cut to 1000 steps per task; one worker is killed mid-run. (minigrid3-cpu
+runs end to end in test_train.py, the paper presets in test_paper_presets.py.)"""
 
 import os
 import signal
@@ -17,31 +18,10 @@ from actors.schedule import expand_tasks
 from cdreamer.records import read_records
 from learner.config import load
 
-TOTAL = 1200  # env steps of the smoke run
-
-
-def smoke(preset: str, run_dir, total: int = TOTAL, *extra: str) -> tuple[list[str], list[str]]:
-    """(the command line, its --set settings): the preset with the budget cut to `total`."""
-    tasks = expand_tasks(load([preset]).run.tasks)
-    settings = [f"run.steps_per_task=[{total // len(tasks)}]", "replay.prefill=300",
-                f"eval.every={total}", "eval.episodes=1", "learner.log_every=1", *extra]
-    return [sys.executable, "-m", "cdreamer", "train", "--preset", preset, "--run-dir",
-            str(run_dir), "--num-cpus", "2", "--no-progress", "--set", *settings], settings
-
-
-@pytest.mark.timeout(600)
-@pytest.mark.parametrize("preset", ["minigrid3-cpu", "minihack4-cpu"])
-def test_a_cpu_preset_trains_and_evaluates_every_task(preset, tmp_path):
-    run_dir = tmp_path / "run"
-    command, settings = smoke(preset, run_dir)
-    result = subprocess.run(command, capture_output=True, text=True, timeout=540)
-    assert result.returncode == 0 and "Traceback" not in result.stderr, result.stderr[-3000:]
-    assert yaml.safe_load((run_dir / "config.yaml").read_text()) == load([preset], settings).to_dict()
-    records = read_records(run_dir / "metrics.jsonl")
-    assert [r for r in records if r["kind"] == "train"][-1]["updates"] > 0
-    evals = {(r["task"], r["env_step"]) for r in records if r["kind"] == "eval"}
-    tasks = expand_tasks(load([preset]).run.tasks)
-    assert evals == {(task, step) for task in tasks for step in (0, TOTAL)}
+PRESET, TOTAL = "minihack4-cpu", 4000  # env steps of the run
+TASKS = expand_tasks(load([PRESET]).run.tasks)
+SETTINGS = [f"run.steps_per_task=[{TOTAL // len(TASKS)}]", "replay.prefill=300",
+            "train_ratio=1", f"eval.every={TOTAL}", "eval.episodes=1", "learner.log_every=1"]
 
 
 def _ours(names) -> set[str]:
@@ -73,12 +53,13 @@ def _env_workers(ancestor: int) -> list[int]:
 
 
 @pytest.mark.timeout(600)
-def test_a_minihack_run_whose_worker_is_killed_leaves_no_temporary_directories(tmp_path):
+def test_a_minihack_run_trains_evaluates_survives_a_killed_worker_and_leaves_no_temp_dirs(tmp_path):
     """NLE keeps per-env files in temporary directories that only close() removes: a killed
     worker's restart removes its predecessor's, and the run's stop closes the rest."""
     before = _ours(os.listdir(tempfile.gettempdir()))
     run_dir = tmp_path / "run"
-    command = smoke("minihack4-cpu", run_dir, 4000, "train_ratio=1")[0]
+    command = [sys.executable, "-m", "cdreamer", "train", "--preset", PRESET, "--run-dir",
+               str(run_dir), "--num-cpus", "2", "--no-progress", "--set", *SETTINGS]
     with open(tmp_path / "train.log", "w") as log:
         proc = subprocess.Popen(command, stdout=log, stderr=log)
         killed, end = False, time.monotonic() + 500
@@ -91,6 +72,12 @@ def test_a_minihack_run_whose_worker_is_killed_leaves_no_temporary_directories(t
                 killed = True
             time.sleep(0.2)
         assert proc.wait(60) == 0, (tmp_path / "train.log").read_text()[-3000:]
-    events = [r["event"] for r in read_records(run_dir / "metrics.jsonl") if r["kind"] == "status"]
+    assert "Traceback" not in (tmp_path / "train.log").read_text()
+    assert yaml.safe_load((run_dir / "config.yaml").read_text()) == load([PRESET], SETTINGS).to_dict()
+    records = read_records(run_dir / "metrics.jsonl")
+    assert [r for r in records if r["kind"] == "train"][-1]["updates"] > 0
+    evals = {(r["task"], r["env_step"]) for r in records if r["kind"] == "eval"}
+    assert evals == {(task, step) for task in TASKS for step in (0, TOTAL)}
+    events = [r["event"] for r in records if r["kind"] == "status"]
     assert killed and "worker_restarted" in events, events
     assert _ours(os.listdir(tempfile.gettempdir())) - before == set()
