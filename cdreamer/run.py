@@ -24,7 +24,9 @@
 import hashlib
 import json
 import logging
+import shutil
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -248,6 +250,10 @@ class Run:
                 log.warning("actors did not close cleanly: %s", cause(e))
             for actor in [*self.workers, self.evaluator, self.learner]:
                 ray.kill(actor, no_restart=True)
+            # What an actor killed mid-restart left; actors on other nodes clean theirs on
+            # their next start (the same names).
+            for path in Path(tempfile.gettempdir()).glob(f"{self.tempdir_prefix}-*"):
+                shutil.rmtree(path, ignore_errors=True)
         if self.replay is not None:
             self._stop_replay(event)
         if self.server is not None and self.server.poll() is None:
