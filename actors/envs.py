@@ -231,15 +231,26 @@ def sequence_spec(tasks: list[str], obs_mode: str = "pixels") -> SequenceSpec:
                         max(values) if values else None)
 
 
-def private_tempdir(name: str) -> Path:
-    """Points this process's temporary files at a fresh gettempdir()/name, removing what a
-    killed process of the same name left there: NLE keeps per-env files in temporary
-    directories that only `close()` removes. For Ray actors, which may be killed and restarted."""
-    path = Path(tempfile.gettempdir()) / name
-    shutil.rmtree(path, ignore_errors=True)
-    path.mkdir(parents=True)
-    tempfile.tempdir = str(path)
-    return path
+class PrivateTempdir:
+    """Points this process's temporary files at a fresh gettempdir()/name, first removing what
+    a killed process of the same name left there: NLE keeps per-env files in temporary
+    directories that only `close()` removes. For Ray actors, which may be killed and restarted
+    with the same arguments. `close()` removes it and restores the previous temp dir."""
+
+    def __init__(self, name: str):
+        self.path, self._previous = Path(tempfile.gettempdir()) / name, tempfile.tempdir
+        try:
+            shutil.rmtree(self.path)
+        except FileNotFoundError:
+            pass
+        except OSError as e:
+            raise OSError(f"cannot clear the actor's temporary directory {self.path}: {e}") from None
+        self.path.mkdir(parents=True)
+        tempfile.tempdir = str(self.path)
+
+    def close(self) -> None:
+        tempfile.tempdir = self._previous
+        shutil.rmtree(self.path, ignore_errors=True)
 
 
 def collect(env: DreamerEnv, policy_fn: Callable[[dict], int], seed: int | None = None) -> dict[str, np.ndarray]:

@@ -6,13 +6,11 @@ An episode is a success when it ends by termination with a positive last reward 
 goal, MiniHack's win); time-limit truncation and death are failures.
 """
 
-import shutil
-
 import numpy as np
 import ray
 import torch
 
-from actors.envs import make_env, private_tempdir
+from actors.envs import PrivateTempdir, make_env
 from learner.agents import make_agent
 from learner.config import Config
 
@@ -22,9 +20,9 @@ EVAL_SEED_OFFSET = 10**6  # eval seeds never collide with the training workers' 
 class Evaluator:
     def __init__(self, tasks: list[str], config: dict, obs_mode: str, time_limit: int,
                  action_dim: int, episodes: int, seed: int = 0, tempdir: str | None = None):
-        """`tempdir`: a name for its own temporary directory (`private_tempdir`)."""
+        """`tempdir`: a name for its own temporary directory (`PrivateTempdir`)."""
         torch.set_num_threads(1)
-        self.tempdir = private_tempdir(tempdir) if tempdir else None
+        self.tempdir = PrivateTempdir(tempdir) if tempdir else None
         self.seeds = [EVAL_SEED_OFFSET + seed * 1000 + i for i in range(episodes)]
         torch.manual_seed(self.seeds[0])  # the untrained policy, as the seed says
         self.tasks = list(dict.fromkeys(tasks))  # each task once, in training order
@@ -70,7 +68,7 @@ class Evaluator:
             for env in envs:
                 env.close()
         if self.tempdir:
-            shutil.rmtree(self.tempdir, ignore_errors=True)
+            self.tempdir.close()
 
 
 RemoteEvaluator = ray.remote(Evaluator)

@@ -11,14 +11,13 @@ but IMPALA, which keeps none.
 """
 
 import os
-import shutil
 from collections import defaultdict
 
 import numpy as np
 import ray
 import torch
 
-from actors.envs import make_env, private_tempdir
+from actors.envs import PrivateTempdir, make_env
 from actors.unrolls import Unrolls
 from learner.agents import make_agent
 from learner.config import IMPALA_ALGOS, QUEUE_TABLE, Config
@@ -30,9 +29,9 @@ class EnvWorker:
                  obs_mode: str = "symbolic", time_limit: int = 100, action_dim: int | None = None,
                  seed: int = 0, token: str | None = None, score_episodes: bool = False,
                  tempdir: str | None = None):
-        """`tempdir`: a name for this worker's own temporary directory (`private_tempdir`)."""
+        """`tempdir`: a name for this worker's own temporary directory (`PrivateTempdir`)."""
         torch.set_num_threads(1)
-        self.tempdir = private_tempdir(tempdir) if tempdir else None
+        self.tempdir = PrivateTempdir(tempdir) if tempdir else None
         torch.manual_seed(seed)  # its initial policy, latent samples and actions
         self.seed, self.obs_mode, self.time_limit = seed, obs_mode, time_limit
         self.rng = np.random.default_rng(seed)
@@ -140,7 +139,7 @@ class EnvWorker:
             env.close()
         self.replay.close()
         if self.tempdir:
-            shutil.rmtree(self.tempdir, ignore_errors=True)
+            self.tempdir.close()
 
 
 RemoteEnvWorker = ray.remote(EnvWorker)

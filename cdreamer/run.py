@@ -24,6 +24,7 @@
 import hashlib
 import json
 import logging
+import secrets
 import shutil
 import subprocess
 import tempfile
@@ -96,7 +97,8 @@ def check_spec(config: Config, spec: SequenceSpec) -> SequenceSpec:
     if spec.obs_values is not None and spec.obs_values > config.model.grid_values:
         raise ValueError(f"model.grid_values: {config.model.grid_values}, but the tasks' "
                          f"{config.run.obs_mode} observations take {spec.obs_values} values per "
-                         f"cell; set --set model.grid_values={spec.obs_values}")
+                         f"cell; it must be at least that (cdreamer train --set "
+                         f"model.grid_values={spec.obs_values})")
     return spec
 
 
@@ -108,8 +110,9 @@ class Run:
         self.action_dim = check_spec(config, spec).action_dim
         self.settings = json.loads((self.dir / "run.json").read_text())
         # The actors' temporary directories, named after the run so that a restarted actor
-        # removes what its killed predecessor left (actors.envs.private_tempdir).
-        key = hashlib.sha1(str(self.dir.resolve()).encode()).hexdigest()[:12]
+        # removes what its killed predecessor left (actors.envs.PrivateTempdir); runs made
+        # before run ids existed are named by their directory.
+        key = self.settings.get("id") or hashlib.sha1(str(self.dir.resolve()).encode()).hexdigest()[:12]
         self.tempdir_prefix = f"cdreamer-{key}"
         self.server: subprocess.Popen | None = None
         self.replay: ReplayClient | None = None
@@ -130,7 +133,7 @@ class Run:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.yaml").write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
         (run_dir / "run.json").write_text(json.dumps({"replay_address": replay_address,
-                                                      "token": token}))
+                                                      "token": token, "id": secrets.token_hex(6)}))
         run = cls(run_dir, config, spec)
         phases = schedule.phases
         with RunLog(run_dir) as records:

@@ -33,7 +33,8 @@ from tqdm import tqdm
 
 from cdreamer import report
 from cdreamer.records import read_records
-from cdreamer.run import Run, RunError, check, run_config, start_ray, trial_bundles
+from actors.envs import sequence_spec
+from cdreamer.run import Run, RunError, check, check_spec, run_config, start_ray, trial_bundles
 from learner.config import PRESETS, Config, config_changes, from_snapshot, load
 from replay_server.admission import ADMISSIONS
 from replay_server.sampling import SAMPLINGS
@@ -84,7 +85,7 @@ def variant_overrides(variant: str) -> tuple[list[str], list[str]]:
 
 
 def trials(args) -> list[tuple[Path, Config]]:
-    out = []
+    out, specs = [], {}  # (tasks, obs mode) -> their SequenceSpec, made once
     for variant in args.variants:
         presets, overrides = variant_overrides(variant)
         times = budget_times(variant)[1]
@@ -95,7 +96,10 @@ def trials(args) -> list[tuple[Path, Config]]:
                                      f"eval.every={base.eval.every * times}"]
         for seed in args.seeds:
             config = load(args.preset + presets, args.overrides + overrides + [f"seed={seed}"])
-            check(config)
+            spec_key = (tuple(check(config).tasks), config.run.obs_mode)
+            if spec_key not in specs:
+                specs[spec_key] = sequence_spec(list(spec_key[0]), spec_key[1])
+            check_spec(config, specs[spec_key])
             out.append((args.dir / variant / f"seed{seed}", config))
     if args.single_task_refs:
         lengths = {}  # each task once, with the length of its first phase

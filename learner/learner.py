@@ -289,7 +289,10 @@ class Learner:
         state = torch.load(paths[-1], map_location=self.device, weights_only=False)
         self.agent.load_state_dict(state["agent"])
         for name, optimizer in self.agent.optimizers.items():
+            made = [group.get("foreach") for group in optimizer.param_groups]
             optimizer.load_state_dict(state["optimizers"][name])
+            for group, foreach in zip(optimizer.param_groups, made):  # this code's, not the saver's
+                group["foreach"] = foreach
         self.agent.anchor = state["anchor"]
         self.counters.update(state["counters"])
         torch.set_rng_state(state["torch_rng"])

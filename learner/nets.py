@@ -112,10 +112,10 @@ class OneHotFeat:
         return torch.cat([self.deter, self.stoch.flatten(-2)], -1)
 
     def gathers(self, weight: torch.Tensor) -> bool:
-        """Whether a product with `weight` sums columns: without a gradient for it (embedding_bag's
-        backward is slower than a matmul's) and from GATHER_MIN_ROWS rows."""
-        return (not (torch.is_grad_enabled() and weight.requires_grad)
-                and self.deter[..., 0].numel() >= GATHER_MIN_ROWS)
+        """Whether a product with `weight` sums columns: without a gradient for it or stoch
+        (embedding_bag's backward is slower than a matmul's) and from GATHER_MIN_ROWS rows."""
+        wanted = torch.is_grad_enabled() and (weight.requires_grad or self.stoch.requires_grad)
+        return not wanted and self.deter[..., 0].numel() >= GATHER_MIN_ROWS
 
 
 def onehot_linear(index: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
@@ -135,8 +135,9 @@ class FeatLinear(nn.Linear):
         if not x.gathers(self.weight):
             return super().forward(x.dense())
         deter = x.deter.shape[-1]
-        return (F.linear(x.deter, self.weight[:, :deter], self.bias)
-                + onehot_linear(x.index, self.weight[:, deter:]))
+        part = F.linear(x.deter, self.weight[:, :deter], self.bias)
+        # In the dtype autocast gave the product (embedding_bag is not autocast).
+        return part + onehot_linear(x.index, self.weight[:, deter:].to(part.dtype))
 
 
 def dense(inp: int, out: int, norm: bool, act: str) -> nn.Sequential:

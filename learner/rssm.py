@@ -64,7 +64,8 @@ class RSSM(nn.Module):
         `sample` only deter is computed: when a posterior follows, the prior's sample is unused.
         `feat`, the state's OneHotFeat, may sum the stoch input's columns (`gathers`)."""
         weight = self.img_in_stoch.weight
-        stoch_in = (onehot_linear(feat.index, weight) if feat is not None and feat.gathers(weight)
+        stoch_in = (onehot_linear(feat.index, weight.to(action_in.dtype))  # autocast's dtype
+                    if feat is not None and feat.gathers(weight)
                     else self.img_in_stoch(state["stoch"].flatten(-2)))
         x = self.img_in_post(stoch_in + action_in)
         deter = self.gru(x, state["deter"])

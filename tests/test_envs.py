@@ -1,9 +1,11 @@
 """The environment suite on real Minigrid and MiniHack environments."""
 
+import tempfile
+
 import numpy as np
 import pytest
 
-from actors.envs import TASK_SEQUENCES, collect, make_env, sequence_spec
+from actors.envs import TASK_SEQUENCES, PrivateTempdir, collect, make_env, sequence_spec
 
 MINIGRID_TASKS = sorted(set(TASK_SEQUENCES["minigrid3"] + TASK_SEQUENCES["minigrid3-9x9"]))
 SHAPES = {
@@ -162,3 +164,20 @@ def test_small_crossings_that_minigrid_does_not_register(task, size, obstacle):
     assert any(cell is not None and cell.type == obstacle for cell in inner)  # the crossing
     assert any(cell is not None and cell.type == "goal" for cell in inner)
     env.close()
+
+
+def test_private_tempdir_clears_a_predecessors_files_and_restores_on_close(tmp_path, monkeypatch):
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    left = tmp_path / "cdreamer-x-worker0" / "nleabc"
+    left.mkdir(parents=True)
+    private = PrivateTempdir("cdreamer-x-worker0")
+    assert not left.exists() and tempfile.gettempdir() == str(private.path)
+    made = tempfile.mkdtemp(prefix="nle")
+    assert made.startswith(str(private.path))
+    private.close()
+    assert not private.path.exists() and tempfile.gettempdir() == str(tmp_path)
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "cdreamer-x-worker1").symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(OSError, match="cannot clear the actor's temporary directory"):
+        PrivateTempdir("cdreamer-x-worker1")
+    assert (tmp_path / "elsewhere").exists()

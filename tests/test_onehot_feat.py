@@ -89,7 +89,8 @@ def test_imagination_feeds_the_policy_the_dense_features():
 
 
 def _reference_loss(ac, world_model, start, start_cont, reward_fn):
-    """ActorCritic.loss as first written: dense features, a forward per use."""
+    """ActorCritic.loss as first written: dense features, a forward per use. (`imagine` is
+    shared; its column sums are checked against the dense img_step above.)"""
     cfg = ac.cfg
     with torch.no_grad():
         states, actions = world_model.rssm.imagine(lambda f: ac.act(f.dense()), start, cfg.horizon)
@@ -141,3 +142,21 @@ def test_behavior_loss_equals_the_dense_reference(algo, slowreg):
     assert abs(float(critic.detach())) > 1e-3 and abs(float(actor.detach())) > 1e-4  # compared something
     for got, want in zip(actor_grads + critic_grads, reference[2] + reference[3]):
         torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-6)
+
+
+def test_under_bf16_autocast_the_column_sum_keeps_autocasts_dtype():
+    feat, dense = _onehot_feat(3)
+    torch.manual_seed(0)
+    layer = FeatLinear(D + S * C, 7)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        assert feat.gathers(layer.weight)
+        got, want = layer(feat), layer(dense)
+    assert got.dtype == want.dtype == torch.bfloat16
+    torch.testing.assert_close(got.float(), want.float(), rtol=2e-2, atol=2e-2)
+
+
+def test_a_gradient_wanted_for_stoch_keeps_the_dense_product():
+    feat, _ = _onehot_feat(4)
+    frozen = FeatLinear(D + S * C, 7).requires_grad_(False)
+    assert feat.gathers(frozen.weight)
+    assert not OneHotFeat(feat.deter, feat.stoch.clone().requires_grad_()).gathers(frozen.weight)

@@ -77,12 +77,18 @@ def test_two_trials_complete_a_rerun_skips_them_and_a_failing_trial_is_retried_o
     again = sweep(tmp_path / "s", cluster, "--seeds", "0-1", "--set", *TRIAL)
     assert again.returncode == 0 and "2 of 2 trials done (2 skipped as finished)" in again.stderr
 
-    # Grid values 0..1 cannot embed Minigrid's object ids: the learner's batch check or the
-    # evaluator's embedding, whichever meets one first, fails the trial.
-    failing = sweep(tmp_path / "f", cluster, "--seeds", "0", "--set", *TRIAL, "model.grid_values=2")
+    # A reward scale that overflows the first world-model loss passes every up-front check;
+    # the learner refuses the non-finite loss and so fails the trial.
+    failing = sweep(tmp_path / "f", cluster, "--seeds", "0", "--set", *TRIAL,
+                    "world_model.reward_scale=1e38")
     assert failing.returncode != 0
     assert "retrying it once" in failing.stderr and "failed trials:" in failing.stderr
-    assert any(s in failing.stderr for s in ("model.grid_values = 2", "index out of range"))
+    assert "non-finite world_model loss" in failing.stderr
+    # Grid values 0..1 cannot embed Minigrid's object ids: refused before any trial starts.
+    refused = sweep(tmp_path / "g", cluster, "--seeds", "0", "--set", *TRIAL, "model.grid_values=2")
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr
+    assert "model.grid_values: 2, but the tasks' symbolic observations take 11" in refused.stderr
+    assert not (tmp_path / "g" / "fifo").exists()
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
