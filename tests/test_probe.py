@@ -39,7 +39,7 @@ def trained_run(tmp_path, name, episodes, cfg, spec):
     """A run dir whose checkpoint is an agent whose world model took UPDATES steps on
     `episodes` alone (the probe reads nothing else)."""
     torch.manual_seed(0)
-    agent = Agent(*spec, cfg)
+    agent = Agent(*spec[:3], cfg)  # obs shape, dtype, actions
     optimizer = agent.optimizers["world_model"]
     rng = np.random.default_rng(0)
     for _ in range(UPDATES):
