@@ -382,11 +382,12 @@ def test_imagine_layout():
 
 # --- 7. actor-critic -----------------------------------------------------------------------
 
-def imagination_setup(algo):
-    """(world model, task actor-critic, start states [N, ...], N) from one batch's posteriors."""
+def imagination_setup(algo, **batch):
+    """(world model, task actor-critic, start states [N, ...], N) from one batch's posteriors
+    (`batch`: make_batch's sizes)."""
     agent = make_agent("vector", algo)
     with torch.no_grad():
-        _, _, post = agent.world_model.loss(make_batch())
+        _, _, post = agent.world_model.loss(make_batch(**batch))
     start = {k: v.flatten(0, 1) for k, v in post.items()}
     return agent.world_model, agent.task_behavior, start, start["deter"].shape[0]
 

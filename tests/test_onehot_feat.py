@@ -13,7 +13,7 @@ from torch.nn import functional as F
 
 from learner.maths import imagined_targets, percentile_scale
 from learner.nets import GATHER_MIN_ROWS, FeatLinear, OneHotFeat, mlp
-from tests.test_learner_model import make_agent, make_batch
+from tests.test_learner_model import imagination_setup as learner_model_setup
 
 S, C, D = 4, 5, 3
 ROWS = GATHER_MIN_ROWS + 10
@@ -60,14 +60,10 @@ def test_onehot_feat_refuses_indexing_past_the_first_dim():
 
 
 def imagination_setup(algo):
-    """(world model, task actor-critic, start states [N, ...], N) from posteriors of a batch
-    with enough valid steps for the imagined products to sum columns."""
-    agent = make_agent("vector", algo)
-    with torch.no_grad():
-        _, _, post = agent.world_model.loss(make_batch(b=8, t=40))
-    start = {k: v.flatten(0, 1) for k, v in post.items()}
-    assert start["deter"].shape[0] >= GATHER_MIN_ROWS
-    return agent.world_model, agent.task_behavior, start, start["deter"].shape[0]
+    """learner_model's, from a batch with enough valid steps for imagined products to sum columns."""
+    setup = learner_model_setup(algo, b=8, t=40)
+    assert setup[3] >= GATHER_MIN_ROWS
+    return setup
 
 
 def test_imagination_feeds_the_policy_the_dense_features():
