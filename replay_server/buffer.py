@@ -189,8 +189,13 @@ class ReplayBuffer:
 
     # ----- insert
 
-    def insert_stream(self) -> InsertStream:
-        self._check_writable()
+    def insert_stream(self, started_before_closing: bool = False) -> InsertStream:
+        """`started_before_closing`: the call began before shutdown did, so it is in flight
+        and may still open its stream while the server drains."""
+        if started_before_closing:
+            self._check_not_failed()
+        else:
+            self._check_writable()
         return InsertStream(self)
 
     def _check_writable(self) -> None:
@@ -591,6 +596,7 @@ class ReplayBuffer:
                 **{k: v for k, v in self.counters.items() if k != "next_id"},
                 "metadata_bytes": self.index.metadata_bytes,
                 "cached_bytes": sum(nbytes for _, nbytes in self.cached.values()),
+                "staged_bytes": self.staged_bytes,
             }
             entries = list(self.index.entries.values()) if group_by else []
         episodes, steps = Counter(), Counter()  # counted outside the lock: commits go on

@@ -30,7 +30,8 @@ from replay_server.tensors import FieldSpec
 REQUEST_BYTES = 1 << 20  # episodes are packed into insert messages of about this size
 _SCALAR_INFO = ("num_episodes", "num_steps", "capacity_steps", "admission", "sampling",
                 "episodes_received", "steps_received", "steps_sampled", "batches_sampled",
-                "samples_per_insert", "groups_omitted", "metadata_bytes", "table", "cached_bytes")
+                "samples_per_insert", "groups_omitted", "metadata_bytes", "table", "cached_bytes",
+                "staged_bytes")
 WINDOWS = {"overlapping": replay_pb2.WINDOWS_OVERLAPPING, "inside": replay_pb2.WINDOWS_INSIDE}
 
 

@@ -56,6 +56,7 @@ class ReplayServicer:
         self._changed = asyncio.Event()
         self._credits: set[Credit] = set()
         self._rejections = RejectionLog()
+        self.draining = False  # set when shutdown begins; calls started before it go on
         for table in tables.values():
             table.on_change.append(lambda: self._loop.call_soon_threadsafe(self._wake_samplers))
 
@@ -86,10 +87,11 @@ class ReplayServicer:
         """Requests arrive as raw bytes (see wire.py) and are decoded into zero-copy views;
         the first names the table."""
         stream, staging = None, None
+        in_flight = not self.draining
         try:
             number = 0
             async for data in request_iterator:
-                staging = self._insert_pool.submit(self._stage, stream, data, number)
+                staging = self._insert_pool.submit(self._stage, stream, data, number, in_flight)
                 stream, number = await asyncio.wrap_future(staging)
                 staging = None
             committed = await self._insert_work(stream.commit) if stream else None
@@ -109,17 +111,18 @@ class ReplayServicer:
             episodes_received=committed.received, episodes_admitted=committed.admitted,
             duplicate=committed.duplicate, episode_ids=committed.ids)
 
-    def _stage(self, stream: InsertStream | None, data: bytes,
-               number: int) -> tuple[InsertStream, int]:
+    def _stage(self, stream: InsertStream | None, data: bytes, number: int,
+               in_flight: bool) -> tuple[InsertStream, int]:
         """Validates and stages one request's episodes (the first request opens the stream on
-        its table); returns the stream and the next episode number."""
+        its table; `in_flight`: even while the server drains); returns the stream and the next
+        episode number."""
         episodes, insert_id, table = wire.decode_insert_request(data)
         if stream is not None:
             if table and table != stream.buffer.name:
                 raise InvalidArgument(f"table: {clip(table)!r} differs from the stream's first "
                                       f"{stream.buffer.name!r}")
             return stream, self._stage_into(stream, episodes, insert_id, number)
-        stream = self._table(table).insert_stream()
+        stream = self._table(table).insert_stream(started_before_closing=in_flight)
         try:
             return stream, self._stage_into(stream, episodes, insert_id, number)
         except BaseException:  # the caller never sees this stream
@@ -566,6 +569,7 @@ class ReplayServer:
 
     async def _stop(self, grace: float) -> None:
         await self.health.enter_graceful_shutdown()
+        self.servicer.draining = True
         for table in self.tables.values():
             table.begin_closing()
         await self.server.stop(grace)

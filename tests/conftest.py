@@ -3,6 +3,7 @@
 import contextlib
 import signal
 import subprocess
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -82,3 +83,10 @@ def make_episode(steps: int, rng: np.random.Generator | None = None, obs_shape=(
         "step": np.arange(steps, dtype=np.int64),
         "tag": np.full(steps, tag, np.int64),
     }
+
+
+def wait_until(predicate, timeout=10.0) -> bool:
+    end = time.monotonic() + timeout
+    while not predicate() and time.monotonic() < end:
+        time.sleep(0.05)
+    return predicate()

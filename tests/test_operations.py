@@ -20,7 +20,7 @@ from grpc_reflection.v1alpha.proto_reflection_descriptor_database import (
 from replay_server.proto import replay_pb2, replay_pb2_grpc
 from replay_server.tensors import to_tensor
 from replay_server.process import wait_listening
-from tests.conftest import make_episode
+from tests.conftest import make_episode, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -166,6 +166,8 @@ def test_sigterm_drains_in_flight_inserts_and_restarts_exactly(start_server):
 
     response = stub.InsertEpisodes.future(slow_stream())
     sent_first.wait(10)
+    with server.client() as client:
+        assert wait_until(lambda: client.info()["staged_bytes"] > 0)  # the first is staged
     server.proc.send_signal(signal.SIGTERM)
     assert next(watch).status == health_pb2.HealthCheckResponse.NOT_SERVING
     watch.cancel()  # a watch never ends by itself, so it would hold the drain for --grace

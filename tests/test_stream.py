@@ -10,18 +10,11 @@ import numpy as np
 import pytest
 
 from replay_server.proto import replay_pb2, replay_pb2_grpc
-from tests.conftest import make_episode
+from tests.conftest import make_episode, wait_until
 
 
 def sampled(client) -> int:
     return client.info()["batches_sampled"]
-
-
-def wait_until(predicate, timeout=10.0):
-    end = time.monotonic() + timeout
-    while not predicate() and time.monotonic() < end:
-        time.sleep(0.05)
-    return predicate()
 
 
 def open_raw_stream(server, **request):

@@ -140,7 +140,7 @@ class FieldSpec(_message.Message):
     def __init__(self, name: _Optional[str] = ..., dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class GetInfoResponse(_message.Message):
-    __slots__ = ("num_episodes", "num_steps", "capacity_steps", "admission", "sampling", "episodes_received", "steps_received", "signature", "steps_sampled", "batches_sampled", "samples_per_insert", "episodes_by_group", "steps_by_group", "groups_omitted", "metadata_bytes", "limits", "table", "tables", "cached_bytes")
+    __slots__ = ("num_episodes", "num_steps", "capacity_steps", "admission", "sampling", "episodes_received", "steps_received", "signature", "steps_sampled", "batches_sampled", "samples_per_insert", "episodes_by_group", "steps_by_group", "groups_omitted", "metadata_bytes", "limits", "table", "tables", "cached_bytes", "staged_bytes")
     class EpisodesByGroupEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -174,6 +174,7 @@ class GetInfoResponse(_message.Message):
     TABLE_FIELD_NUMBER: _ClassVar[int]
     TABLES_FIELD_NUMBER: _ClassVar[int]
     CACHED_BYTES_FIELD_NUMBER: _ClassVar[int]
+    STAGED_BYTES_FIELD_NUMBER: _ClassVar[int]
     num_episodes: int
     num_steps: int
     capacity_steps: int
@@ -193,7 +194,8 @@ class GetInfoResponse(_message.Message):
     table: str
     tables: _containers.RepeatedScalarFieldContainer[str]
     cached_bytes: int
-    def __init__(self, num_episodes: _Optional[int] = ..., num_steps: _Optional[int] = ..., capacity_steps: _Optional[int] = ..., admission: _Optional[str] = ..., sampling: _Optional[str] = ..., episodes_received: _Optional[int] = ..., steps_received: _Optional[int] = ..., signature: _Optional[_Iterable[_Union[FieldSpec, _Mapping]]] = ..., steps_sampled: _Optional[int] = ..., batches_sampled: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., episodes_by_group: _Optional[_Mapping[str, int]] = ..., steps_by_group: _Optional[_Mapping[str, int]] = ..., groups_omitted: _Optional[int] = ..., metadata_bytes: _Optional[int] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., table: _Optional[str] = ..., tables: _Optional[_Iterable[str]] = ..., cached_bytes: _Optional[int] = ...) -> None: ...
+    staged_bytes: int
+    def __init__(self, num_episodes: _Optional[int] = ..., num_steps: _Optional[int] = ..., capacity_steps: _Optional[int] = ..., admission: _Optional[str] = ..., sampling: _Optional[str] = ..., episodes_received: _Optional[int] = ..., steps_received: _Optional[int] = ..., signature: _Optional[_Iterable[_Union[FieldSpec, _Mapping]]] = ..., steps_sampled: _Optional[int] = ..., batches_sampled: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., episodes_by_group: _Optional[_Mapping[str, int]] = ..., steps_by_group: _Optional[_Mapping[str, int]] = ..., groups_omitted: _Optional[int] = ..., metadata_bytes: _Optional[int] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., table: _Optional[str] = ..., tables: _Optional[_Iterable[str]] = ..., cached_bytes: _Optional[int] = ..., staged_bytes: _Optional[int] = ...) -> None: ...
 
 class ServerLimits(_message.Message):
     __slots__ = ("max_message_bytes", "max_sample_rows", "max_batch_bytes", "max_metadata_keys", "max_metadata_bytes", "max_stream_bytes", "max_staged_bytes", "dedup_window", "max_ids_per_request", "max_prefetch_batches", "cache_bytes")
