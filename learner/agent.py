@@ -157,6 +157,19 @@ class Agent(nn.Module):
             b.slow_critic.load_state_dict(b.critic.state_dict())
         self.register_buffer("updates", torch.zeros((), dtype=torch.long))
         self.anchor: dict[str, torch.Tensor] | None = None  # L2 baseline: previous task's weights
+        if config.compile != "none":
+            self._compile_losses(behaviors, config.compile)
+
+    def _compile_losses(self, behaviors: list[ActorCritic], backend: str) -> None:
+        """torch.compile of the world-model and actor-critic losses (inductor: on the CPU too),
+        in place: the modules, their state_dict keys and the acting policy stay as they are."""
+        # inductor's own random kernels would draw other numbers than eager torch's from the
+        # same seed; with the fallback a compiled update samples what an eager one does
+        import torch._inductor.config as inductor  # noqa: PLC0415 (loads inductor only when asked)
+        inductor.fallback_random = True
+        self.world_model.loss = torch.compile(self.world_model.loss, backend=backend)
+        for behavior in behaviors:
+            behavior.loss = torch.compile(behavior.loss, backend=backend)
 
     def acting_behavior(self) -> ActorCritic:
         """The policy that explores (and collects data): Plan2Explore's when it has its own."""

@@ -77,8 +77,7 @@ class ActorCritic(nn.Module):
             steps = target.shape[0]  # the actor's steps: H (returns=next) or H - 1 (arrival)
             advantage = target - value[:steps]
             if cfg.return_norm:
-                first = not bool(self.return_range.any())
-                scale, new_range = percentile_scale(returns, None if first else self.return_range)
+                scale, new_range = percentile_scale(returns, self.return_range)
                 self.return_range.copy_(new_range)
                 advantage = advantage / scale
             if cfg.slowreg:

@@ -1,5 +1,6 @@
 """`python -m learner.bench [--preset tiny|XS|S|minigrid3|minihack4|minihack8]
-[--algo dreamerv2|dreamerv3] [--obs pixels|symbolic] [--length T] [--runs naive,full,p2e]
+[--algo dreamerv2|dreamerv3] [--obs pixels|symbolic] [--length T]
+[--runs naive,full,p2e,compiled]
 [--device cpu|cuda] [--threads N] [--updates N] [--sheeprl-python PATH] [--out PATH]
 [--profile]`.
 
@@ -20,6 +21,9 @@ when it exists: deploy/sheeprl-constraints.txt says how to make it). `full_over_
 median of the per-round ratios; without that interpreter the bench says so and gives no ratio.
 The paper presets (minigrid3, minihack4, minihack8) are timed as the paper ran them:
 DreamerV2 sizes, 16 x 50, their own action count; `--runs full` skips the slow reference.
+`compiled` (not in the default runs: minutes of compiling in its warm-up) is `full` with
+`compile=inductor`; from the same seed and batches its losses follow `full`'s to float rounding,
+and `compiled_loss_gap` is the largest relative difference of their world-model losses.
 `--device cuda` times on the GPU (synchronised after each update; deploy/gpu_measure.sh).
 `--profile` instead prints the top ops of one update (torch.profiler, self CPU time) and the
 learner functions by cumulative time (cProfile).
@@ -51,7 +55,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BATCH, SEED = 16, 0
 OBS = {"pixels": ((64, 64, 3), 256), "symbolic": ((7, 7, 3), 11)}  # shape, values < high
 PAPER_ACTIONS = {"minigrid3": 7, "minihack4": 8, "minihack8": 8}  # other presets: 7
-RUNS = ("naive", "full", "p2e")
+RUNS = ("naive", "full", "p2e", "compiled")
 SHEEPRL_PYTHON = ROOT / ".venv-sheeprl/bin/python"  # the default --sheeprl-python, if it exists
 SHEEPRL_WORKER = ROOT / "scripts/bench_sheeprl.py"
 
@@ -132,7 +136,8 @@ def batches(args) -> list[dict[str, torch.Tensor]]:
 def build(args, run: str):
     """(update function, parameter counts per part)."""
     config = load([args.algo, args.preset] + (["p2e"] if run == "p2e" else []),
-                  [f"batch_size={BATCH}", f"batch_length={args.length}"])
+                  [f"batch_size={BATCH}", f"batch_length={args.length}"]
+                  + (["compile=inductor"] if run == "compiled" else []))
     if run == "naive":
         model = NaiveWorldModel(args.obs, config, args.actions).to(args.device)
         return model.train_step, {"world_model": sum(p.numel() for p in model.parameters())}
@@ -151,10 +156,12 @@ def worker(args) -> None:
     cuda = args.device.startswith("cuda")
     for line in sys.stdin:
         start = time.perf_counter()
-        step(data[int(line) % 2])
+        loss = step(data[int(line) % 2])
         if cuda:
             torch.cuda.synchronize()
-        print(json.dumps({"s": time.perf_counter() - start, "rss_peak_mb": max_rss_mb(),
+        loss = loss if isinstance(loss, float) else loss["world_model_loss"]
+        print(json.dumps({"s": time.perf_counter() - start, "loss": loss,
+                          "rss_peak_mb": max_rss_mb(),
                           **({"gpu_peak_mb": torch.cuda.max_memory_allocated() / 2**20}
                              if cuda else {})}), flush=True)
 
@@ -215,12 +222,13 @@ def bench(args) -> dict:
     procs = {run: subprocess.Popen(worker_command(args, run), cwd=ROOT, text=True,
                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE)
              for run in runs_here}
-    runs = {run: {**read_line(run, p), "times_s": []} for run, p in procs.items()}
+    runs = {run: {**read_line(run, p), "times_s": [], "losses": []} for run, p in procs.items()}
     for i in range(args.warmup + args.updates):
         for run, p in procs.items():
             print(i, file=p.stdin, flush=True)
             out = read_line(run, p)
-            runs[run].update({k: v for k, v in out.items() if k != "s"})
+            runs[run].update({k: v for k, v in out.items() if k not in ("s", "loss")})
+            runs[run]["losses"].append(out.get("loss"))
             if i >= args.warmup:
                 runs[run]["times_s"].append(out["s"])
         print(f"  round {i + 1}/{args.warmup + args.updates}", file=sys.stderr, flush=True)
@@ -232,8 +240,12 @@ def bench(args) -> dict:
         r["iqr_s"] = q3 - q1
     ratios = {f"{run}_over_{ref}": statistics.median(
         a / b for a, b in zip(runs[run]["times_s"], runs[ref]["times_s"]))
-        for run, ref in (("full", "naive"), ("p2e", "naive"), ("full", "sheeprl"))
+        for run, ref in (("full", "naive"), ("p2e", "naive"), ("full", "sheeprl"),
+                         ("compiled", "naive"), ("compiled", "full"), ("compiled", "sheeprl"))
         if run in runs and ref in runs}
+    if {"full", "compiled"} <= runs.keys():
+        ratios["compiled_loss_gap"] = max(abs(a - b) / abs(b) for a, b in zip(
+            runs["compiled"]["losses"], runs["full"]["losses"]))
     result = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
               "torch": torch.__version__, "python": platform.python_version(),
               "cpus": os.cpu_count(), "load_avg_1_5_15": os.getloadavg(),
@@ -264,14 +276,19 @@ def report(result: dict) -> None:
         if run in runs:
             parts = runs[run]["params"].items()
             print(f"params {run}: " + ", ".join(f"{k} {v:,}" for k, v in parts))
+    for run in ("full", "p2e", "compiled"):
         if f"{run}_over_naive" in result:
             print(f"{run} / naive_wm_only  {result[f'{run}_over_naive']:.2f}"
                   + ("  (target <= 1.0)" if run == "full" else ""))
+    if "compiled_over_full" in result:
+        print(f"compiled / full  {result['compiled_over_full']:.2f}; world-model losses apart "
+              f"by at most {result['compiled_loss_gap']:.1e} (relative)")
     sheeprl = result.get("sheeprl")
-    if "full_over_sheeprl" in result:
-        print(f"full / sheeprl {sheeprl['version']} (measured in this run, alternated)  "
-              f"{result['full_over_sheeprl']:.2f}  (target <= 0.5)")
-    elif sheeprl:
+    for run in ("full", "compiled"):
+        if f"{run}_over_sheeprl" in result:
+            print(f"{run} / sheeprl {sheeprl['version']} (measured in this run, alternated)  "
+                  f"{result[f'{run}_over_sheeprl']:.2f}  (target <= 0.5)")
+    if sheeprl and "full_over_sheeprl" not in result:
         print(f"full / sheeprl: not measured, no ratio ({sheeprl['why']})")
 
 
@@ -306,7 +323,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="dreamerv3; a paper preset: dreamerv2")
     parser.add_argument("--obs", default="pixels", choices=tuple(OBS))
     parser.add_argument("--length", type=int, help="batch length (64; a paper preset: 50)")
-    parser.add_argument("--runs", default=",".join(RUNS), help="which configurations to time")
+    parser.add_argument("--runs", default="naive,full,p2e",
+                        help=f"which configurations to time, of {','.join(RUNS)}")
     parser.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--updates", type=int, help="timed updates (5; tiny: 20)")

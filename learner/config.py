@@ -75,7 +75,8 @@ def _coerce(default, value, path: str):
         return list(value) if isinstance(value, (list, tuple)) else [value]
     if isinstance(default, bool) or isinstance(value, bool):
         if not (isinstance(default, bool) and isinstance(value, bool)):
-            raise ValueError(f"{path}: expected {type(default).__name__}, got {value!r}")
+            raise ValueError(f"{path}: expected {type(default).__name__}, got {value!r}"
+                             f"{_choices(path)}")
         return value
     if isinstance(default, float) and isinstance(value, (int, str)):
         try:  # YAML reads 1e-3 (no dot) as a string
@@ -83,7 +84,8 @@ def _coerce(default, value, path: str):
         except ValueError:
             pass
     if not isinstance(value, type(default)):
-        raise ValueError(f"{path}: expected {type(default).__name__}, got {value!r}")
+        raise ValueError(f"{path}: expected {type(default).__name__}, got {value!r}"
+                         f"{_choices(path)}")
     return value
 
 
@@ -197,6 +199,7 @@ WHY = {
 CHOICES = {
     "algo": ("dreamerv2", "dreamerv3", *IMPALA_ALGOS),
     "precision": ("float32", "bf16"),
+    "compile": ("none", "inductor", "aot_eager"),
     "model.act": ("elu", "silu"),
     "model.init": ("glorot_uniform", "trunc_normal", "torch"),
     "world_model.kl": ("balance", "free_bits"),
@@ -208,6 +211,10 @@ CHOICES = {
     "behavior.returns": ("arrival", "next"),
     "run.obs_mode": ("pixels", "symbolic"),
 }
+
+
+def _choices(key: str) -> str:
+    return f"; choose from {list(CHOICES[key])}" if key in CHOICES else ""
 
 
 def _get(config: Config, key: str):
@@ -247,8 +254,8 @@ def validate(config: Config) -> Config:
     ]
     for key, ok in checks:
         if not ok:
-            choices = f"; choose from {list(CHOICES[key])}" if key in CHOICES else WHY.get(key, "")
-            raise ValueError(f"{key}: invalid value {_get(config, key)!r}{choices}")
+            raise ValueError(f"{key}: invalid value {_get(config, key)!r}"
+                             f"{_choices(key) or WHY.get(key, '')}")
     if config.algo in IMPALA_ALGOS:
         _check_impala(config)
     # Workers stop max_lead env steps past what the updates account for, and the learner's
@@ -274,7 +281,7 @@ def _check_impala(config: Config) -> None:
                          f"{ratio:g} steps per env step (impala.replay_fraction "
                          f"{cfg.replay_fraction:g}), got {config.train_ratio:g}")
     for key in ("l2.enabled", "plan2explore.enabled", "compile"):
-        if _get(config, key):
+        if _get(config, key) not in (False, "none"):
             raise ValueError(f"{key}: the Dreamer learner's; {config.algo} has none")
     if config.replay.prefill:
         raise ValueError(f"replay.prefill: {config.algo} learns from the first unrolls on (it "

@@ -79,9 +79,6 @@ class Learner:
             raise ConnectionError(f"replay server at {replay_address} unreachable: {e}") from None
         obs_shape, obs_dtype, action_dim = batch_spec(signature, config.algo)
         self.agent = make_agent(obs_shape, obs_dtype, action_dim, config).to(self.device)
-        if config.compile:
-            for module in (self.agent.world_model.encoder, self.agent.world_model.decoder):
-                module.compile()  # in place: state_dict keys and loaded weights stay the module's
         self.publish = publisher or FilePublisher(self.run_dir / "weights")
         # phase: the task phase the L2 anchor was taken in (0: none yet)
         self.counters = {"updates": 0, "version": 0, "replayed_steps": 0, "phase": 0}

@@ -182,16 +182,18 @@ def percentile_scale(returns: Tensor, low_high: Tensor | None, decay: float = 0.
                      p_low: float = 0.05, p_high: float = 0.95) -> tuple[Tensor, Tensor]:
     """DreamerV3 return scale from returns [*] (detached).
 
-    low_high [2] is the previous EMA of the (p_low, p_high) percentiles, or None to start the
-    EMA at the current ones. Returns (scale = max(1, high - low) scalar, new low_high [2]).
+    low_high [2] is the previous EMA of the (p_low, p_high) percentiles, or None or zeros (none
+    yet: a buffer starts at zeros) to start the EMA at the current ones. Returns (scale =
+    max(1, high - low) scalar, new low_high [2]).
     """
     flat = returns.detach().reshape(-1).float()  # quantile takes no bf16 (precision=bf16)
     quantiles = torch.tensor([p_low, p_high], dtype=flat.dtype, device=flat.device)
     current = torch.quantile(flat, quantiles)
     if low_high is None:
         new = current
-    else:
-        new = decay * low_high.detach().to(current) + (1 - decay) * current
+    else:  # a tensor test, not a Python branch on its value: compiled, it stays in the graph
+        low_high = low_high.detach().to(current)
+        new = torch.where(low_high.any(), decay * low_high + (1 - decay) * current, current)
     return (new[1] - new[0]).clamp(min=1.0), new
 
 

@@ -64,7 +64,7 @@ def initialise(module: nn.Module, scheme: str) -> None:
 
 
 def copy_weights(module: nn.Module, state: dict[str, torch.Tensor]) -> None:
-    """Copies a learner's acting weights into `module` in place (a compiled module keeps its
+    """Copies a learner's acting weights into `module` in place (the acting module keeps its
     tensors)."""
     with torch.no_grad():
         for name, tensor in module.state_dict().items():

@@ -7,7 +7,8 @@ defaults:
   method: ""               # a short label of the configuration for reports; "" derives one
   device: cpu              # cpu | cuda | cuda:N
   precision: float32       # float32 | bf16 (autocast on the device, CPU too)
-  compile: false           # torch.compile the encoder and decoder (CUDA)
+  compile: none            # none | inductor: torch.compile the world-model and actor-critic losses (CPU or GPU;
+                           # minutes of compiling first) | aot_eager: traced graphs, eager kernels (a quick check)
   algo: dreamerv2          # dreamerv2 | dreamerv3: the Dreamer learner, the run label's name for its loss
                            # settings below (the presets of these names set them; alone it changes no loss);
                            # impala | clear: the IMPALA learner (learner/impala.py), section `impala`

@@ -73,6 +73,7 @@ class WorldModel(nn.Module):
             return torch.ones(feat.shape[:-1], device=feat.device)
         return torch.sigmoid(self.cont_head(feat).squeeze(-1))
 
+    @torch.compiler.disable  # reads values (the grid check) and raises: not for a graph
     def check_batch(self, batch: dict[str, torch.Tensor]) -> None:
         """Raises ValueError naming the field when the batch does not fit the model."""
         missing = [k for k in BATCH_FIELDS if k not in batch]

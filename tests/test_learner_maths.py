@@ -310,6 +310,7 @@ def test_percentile_scale_first_call_ema_and_floor():
     close(low_high, [5.0, 95.0])
     close(scale, 90.0)
     assert not low_high.requires_grad and not scale.requires_grad
+    close(percentile_scale(returns, torch.zeros(2))[1], [5.0, 95.0])  # zeros: none yet
     scale, low_high = percentile_scale(returns, torch.tensor([0.0, 10.0]), decay=0.99)
     close(low_high, [0.01 * 5.0, 0.99 * 10.0 + 0.01 * 95.0])
     close(scale, 10.85 - 0.05)

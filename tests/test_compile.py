@@ -1,0 +1,37 @@
+"""`compile`: torch.compile of the world-model and actor-critic losses.
+
+aot_eager traces the same graphs inductor compiles (the buffers they update in place, the
+random draws, the guards that decide when to retrace) but runs torch's own kernels, so a
+compiled update must equal an eager one bit for bit; inductor's fused kernels differ from eager
+by float rounding only (`learner.bench --runs full,compiled` reports the gap; its compiling
+takes minutes on these CPUs, too long for this suite).
+"""
+
+import pytest
+import torch
+
+from learner.config import load
+from tests.test_learner_model import make_agent, make_batch
+
+
+def _updates(compile: str, *presets: str) -> tuple[list[dict], dict]:
+    agent = make_agent("grid", *presets, overrides=[f"compile={compile}"])
+    torch.manual_seed(1)
+    metrics = [agent.update(make_batch("grid", b=3, t=8, seed=i % 2)) for i in range(3)]
+    return metrics, agent.state_dict()
+
+
+@pytest.mark.parametrize("presets", [("dreamerv3",), ("dreamerv2", "p2e")])
+def test_compiled_updates_equal_eager_ones_bit_for_bit(presets):
+    eager, eager_state = _updates("none", *presets)
+    compiled, compiled_state = _updates("aot_eager", *presets)
+    assert compiled == eager
+    assert compiled_state.keys() == eager_state.keys()  # checkpoints load either way
+    assert all(torch.equal(compiled_state[k], v) for k, v in eager_state.items())
+
+
+def test_compile_takes_only_its_named_backends():
+    with pytest.raises(ValueError, match=r"compile: invalid value 'fast'.*'aot_eager'"):
+        load(["dreamerv3"], ["compile=fast"])
+    with pytest.raises(ValueError, match=r"compile: expected str, got True; choose from"):
+        load(["dreamerv3"], ["compile=true"])  # its meaning before it named a backend
