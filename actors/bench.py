@@ -40,10 +40,11 @@ from replay_server.client import ReplayClient
 from replay_server.process import launch, wait_listening
 
 ROOT = Path(__file__).resolve().parents[1]
-SUITES = {
-    "minigrid symbolic": ("MiniGrid-DoorKey-8x8-v0", "symbolic"),
-    "minigrid pixels": ("MiniGrid-DoorKey-8x8-v0", "pixels"),
-    "minihack pixel_crop": ("MiniHack-Room-Random-15x15-v0", "pixels"),
+SUITES = {  # task, observations, the preset whose (tiny) policy acts
+    "minigrid symbolic": ("MiniGrid-DoorKey-8x8-v0", "symbolic", "minigrid3-cpu"),
+    "minigrid pixels": ("MiniGrid-DoorKey-8x8-v0", "pixels", "minigrid3-cpu"),
+    "minihack symbolic": ("MiniHack-Room-Random-15x15-v0", "symbolic", "minihack4-cpu"),
+    "minihack pixel_crop": ("MiniHack-Room-Random-15x15-v0", "pixels", "minihack4-cpu"),
 }
 TARGET = 0.5
 ENVS = (4, 16)
@@ -84,8 +85,8 @@ def suite(name: str, envs: int, reps: int, seconds: float) -> dict:
 
 
 def _suite(name: str, envs: int, address: str, reps: int, seconds: float) -> dict:
-    task, obs_mode = SUITES[name]
-    config = load(["minigrid3-cpu"])
+    task, obs_mode, preset = SUITES[name]
+    config = load([preset])
     worker = EnvWorker(task, config.to_dict(), address, num_envs=envs, obs_mode=obs_mode)
     shape, dtype = worker.envs[0].obs_space
     agent = Agent(shape, dtype, worker.action_dim, config)

@@ -24,6 +24,7 @@
 import hashlib
 import json
 import logging
+import re
 import secrets
 import shutil
 import subprocess
@@ -344,10 +345,23 @@ class Run:
         try:
             status = ray.get(ref)
         except ray.exceptions.RayError as e:
-            raise RunError(f"the learner stopped: {cause(e)}") from None
+            raise self._learner_stopped(e) from None
         for record in status.pop("records", []):
             self._log_train(record)
         return status
+
+    def _learner_stopped(self, error: ray.exceptions.RayError) -> RunError:
+        """The one-line error; the learner's whole traceback goes to logs/learner.log."""
+        path = self.dir / "logs" / "learner.log"
+        try:
+            path.parent.mkdir(exist_ok=True)
+            with open(path, "a") as f:
+                text = re.sub(r"\x1b\[[0-9;]*m", "", str(error))  # Ray's terminal colours
+                f.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} the learner stopped:\n{text}\n")
+        except OSError as e:
+            log.warning("cannot write %s: %s", path, e)
+            return RunError(f"the learner stopped: {cause(error)}")
+        return RunError(f"the learner stopped: {cause(error)} (traceback: {path})")
 
     def _log_train(self, record: dict) -> None:
         self.log.write({**record, "kind": "train", "env_step": self.env_steps, "time": time.time()})
@@ -365,7 +379,11 @@ class Run:
         """Newer weights to every worker and train records, from one status call at a time
         (asking more often would only take the learner's time)."""
         if _ready(self.learner_done):
-            raise RunError(f"the learner stopped: {_cause_of(self.learner_done)}")
+            try:
+                ray.get(self.learner_done)
+            except ray.exceptions.RayError as e:
+                raise self._learner_stopped(e) from None
+            raise RunError("the learner stopped: it returned early")
         if self.poll is not None and _ready(self.poll):
             status = ray.get(self.poll)
             self.poll = None
@@ -564,14 +582,6 @@ def cause(error: Exception) -> str:
         lines = str(cause).strip().splitlines()  # traceback after its first line
         return f"{type(cause).__name__}: {lines[0] if lines else ''}"
     return str(error).strip().splitlines()[-1] if str(error).strip() else type(error).__name__
-
-
-def _cause_of(ref) -> str:
-    try:
-        ray.get(ref)
-        return "it returned early"
-    except ray.exceptions.RayError as e:
-        return cause(e)
 
 
 def start_ray(ray_address: str | None, num_cpus: int | None, tries: int = 3) -> None:

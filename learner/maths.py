@@ -85,8 +85,10 @@ def sample_straight_through(logits: Tensor, generator: torch.Generator | None = 
     probs = torch.softmax(logits, -1)
     # Inverse-CDF sampling: one uniform per group (multinomial draws one exponential per class,
     # which was 10x slower here).
-    u = torch.rand(probs.shape[:-1] + (1,), generator=generator, device=probs.device,
-                   dtype=probs.dtype)
+    # No generator argument unless one is given: torch.rand's generator overload takes only
+    # concrete sizes, so under torch.compile a batch of a new size would fail to retrace.
+    seeded = {} if generator is None else {"generator": generator}
+    u = torch.rand(probs.shape[:-1] + (1,), device=probs.device, dtype=probs.dtype, **seeded)
     # The class: how many cumulative probabilities lie below u (the cumulative sum of
     # probabilities never decreases, so searchsorted counts them).
     index = torch.searchsorted(probs.detach().cumsum(-1), u).clamp(max=probs.shape[-1] - 1)

@@ -233,10 +233,17 @@ minigrid3-cpu:
         time_limit: 250}
   replay: {capacity_steps: 20000, prefill: 1000, fsync: false}
   eval: {every: 5000, episodes: 10}
-minihack4-cpu:  # symbolic MiniHack: 9 x 9 crops of (character < 128, colour < 16)
-  presets: [tiny]
-  model: {grid_values: 128}
-  behavior: {actor_lr: 1.0e-4, critic_lr: 1.0e-4}
-  run: {tasks: [minihack4], steps_per_task: [30000], obs_mode: symbolic, envs_per_actor: 2}
-  replay: {capacity_steps: 100000, prefill: 2000, fsync: false}
-  eval: {every: 10000, episodes: 5}
+# minihack4-cpu: the paper's four tasks, symbolic (9 x 9 crops of character < 128 and colour
+# < 16), with minigrid3-cpu's model and loss settings; capacity a quarter of the env steps, as
+# the paper's 1M of 4M. Its tasks and budgets are being measured (docs/results/minihack-tasks).
+minihack4-cpu:
+  presets: [dreamerv3, tiny]
+  batch_length: 16
+  model: {stoch: 16, classes: 16, grid_values: 128}
+  world_model: {lr: 3.0e-4}
+  behavior: {discount: 0.99, actor_lr: 1.0e-4, critic_lr: 1.0e-4, entropy: 3.0e-3}
+  train_ratio: 8.0
+  run: {tasks: [minihack4], steps_per_task: [50000], obs_mode: symbolic, envs_per_actor: 4,
+        time_limit: 250}
+  replay: {capacity_steps: 50000, prefill: 1000, fsync: false}
+  eval: {every: 10000, episodes: 10}

@@ -17,7 +17,9 @@ from tests.test_learner_model import make_agent, make_batch
 def _updates(compile: str, *presets: str) -> tuple[list[dict], dict]:
     agent = make_agent("grid", *presets, overrides=[f"compile={compile}"])
     torch.manual_seed(1)
-    metrics = [agent.update(make_batch("grid", b=3, t=8, seed=i % 2)) for i in range(3)]
+    # the last batch is smaller, so the graphs are retraced with a dynamic batch size
+    metrics = [agent.update(make_batch("grid", b=b, t=8, seed=i))
+               for i, b in enumerate((3, 3, 2))]
     return metrics, agent.state_dict()
 
 

@@ -84,6 +84,10 @@ def test_two_trials_complete_a_rerun_skips_them_and_a_failing_trial_is_retried_o
     assert failing.returncode != 0
     assert "retrying it once" in failing.stderr and "failed trials:" in failing.stderr
     assert "non-finite world_model loss" in failing.stderr
+    learner_log = (tmp_path / "f" / "fifo" / "seed0" / "logs" / "learner.log").read_text()
+    assert 'learner.py", line' in learner_log and "FloatingPointError" in learner_log
+    assert "\x1b[" not in learner_log
+    assert learner_log.count("the learner stopped:") == 2
     # Grid values 0..1 cannot embed Minigrid's object ids: refused before any trial starts.
     refused = sweep(tmp_path / "g", cluster, "--seeds", "0", "--set", *TRIAL, "model.grid_values=2")
     assert refused.returncode == 2 and "Traceback" not in refused.stderr
