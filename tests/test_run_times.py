@@ -1,0 +1,39 @@
+"""scripts/run_times.py: a run's wall time, updates and final success from its records."""
+
+import json
+import subprocess
+import sys
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "scripts/run_times.py", *map(str, args)],
+                          capture_output=True, text=True, timeout=60)
+
+
+def write_log(path, records):
+    path.mkdir(parents=True)
+    (path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+
+
+def test_a_finished_run_gives_its_row_and_an_unfinished_one_an_error(tmp_path):
+    records = [
+        {"kind": "run", "method": "fifo", "seed": 3, "time": 1000.0},
+        {"kind": "status", "event": "started", "env_step": 0, "time": 1000.0},
+        {"kind": "train", "updates": 600, "env_step": 500, "time": 1300.0},
+        {"kind": "status", "event": "resumed", "env_step": 500, "time": 1400.0},
+        {"kind": "eval", "env_step": 1000, "task": "a", "success": 1.0},
+        {"kind": "eval", "env_step": 1000, "task": "b", "success": 0.5},
+        {"kind": "train", "updates": 1200, "env_step": 1000, "time": 1600.0},
+        {"kind": "status", "event": "finished", "env_step": 1000, "time": 1600.0},
+    ]
+    write_log(tmp_path / "done", records)
+    result = run(tmp_path / "done")
+    assert result.returncode == 0, result.stderr
+    # 600 s = 10.0 min, 1200 updates / 600 s, mean of the last evaluation's successes
+    assert f"| {tmp_path / 'done'} | fifo | 3 | 1 | 10.0 | 1000 | 1200 | 2.0 | 0.750 |" in result.stdout
+
+    write_log(tmp_path / "running", records[:-1])
+    result = run(tmp_path / "done", tmp_path / "running")
+    assert result.returncode == 1 and "has not finished" in result.stderr and not result.stdout
+    result = run(tmp_path / "nowhere")
+    assert result.returncode == 1 and "no metrics.jsonl" in result.stderr
