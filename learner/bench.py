@@ -1,7 +1,7 @@
-"""`python -m learner.bench [--preset tiny|XS|S|minigrid3|minihack4|minihack8]
+"""`python -m learner.bench [--preset tiny|XS|S|minigrid3|minihack4|minihack8|minigrid3-cpu]
 [--algo dreamerv2|dreamerv3] [--obs pixels|symbolic] [--length T]
 [--runs naive,full,p2e,compiled]
-[--device cpu|cuda] [--threads N] [--updates N] [--sheeprl-python PATH] [--out PATH]
+[--batch B] [--device cpu|cuda] [--threads N] [--updates N] [--sheeprl-python PATH] [--out PATH]
 [--profile]`.
 
 Seconds per `Agent.update` step (world model + actor-critic), with and without Plan2Explore,
@@ -21,6 +21,7 @@ when it exists: deploy/sheeprl-constraints.txt says how to make it). `full_over_
 median of the per-round ratios; without that interpreter the bench says so and gives no ratio.
 The paper presets (minigrid3, minihack4, minihack8) are timed as the paper ran them:
 DreamerV2 sizes, 16 x 50, their own action count; `--runs full` skips the slow reference.
+`minigrid3-cpu` is timed at that run preset's own settings and batch (4 x 16, symbolic).
 `compiled` (not in the default runs: minutes of compiling in its warm-up) is `full` with
 `compile=inductor`; from the same seed and batches its losses follow `full`'s to float rounding,
 and `compiled_loss_gap` is the largest relative difference of their world-model losses.
@@ -52,7 +53,8 @@ from learner.config import load
 from learner.nets import ACTIVATIONS, make_encoder_decoder
 
 ROOT = Path(__file__).resolve().parents[1]
-BATCH, SEED = 16, 0
+BATCH, SEED = 16, 0  # BATCH: the default --batch
+RUN_PRESETS = {"minigrid3-cpu": "symbolic"}  # timed at their own batch shape, in this obs mode
 OBS = {"pixels": ((64, 64, 3), 256), "symbolic": ((7, 7, 3), 11)}  # shape, values < high
 PAPER_ACTIONS = {"minigrid3": 7, "minihack4": 8, "minihack8": 8}  # other presets: 7
 RUNS = ("naive", "full", "p2e", "compiled")
@@ -60,16 +62,16 @@ SHEEPRL_PYTHON = ROOT / ".venv-sheeprl/bin/python"  # the default --sheeprl-pyth
 SHEEPRL_WORKER = ROOT / "scripts/bench_sheeprl.py"
 
 
-def make_batch(obs: str, gen: torch.Generator, length: int, actions: int
+def make_batch(obs: str, gen: torch.Generator, length: int, actions: int, batch: int = BATCH
                ) -> dict[str, torch.Tensor]:
     shape, high = OBS[obs]
-    is_first = (torch.arange(length) == 0).expand(BATCH, -1).clone()
-    action = F.one_hot(torch.randint(0, actions, (BATCH, length), generator=gen), actions)
-    return {"obs": torch.randint(0, high, (BATCH, length, *shape), generator=gen,
+    is_first = (torch.arange(length) == 0).expand(batch, -1).clone()
+    action = F.one_hot(torch.randint(0, actions, (batch, length), generator=gen), actions)
+    return {"obs": torch.randint(0, high, (batch, length, *shape), generator=gen,
                                  dtype=torch.uint8),
-            "action": action.float(), "reward": torch.randn(BATCH, length, generator=gen),
-            "is_first": is_first, "is_terminal": torch.zeros(BATCH, length, dtype=torch.bool),
-            "valid": torch.ones(BATCH, length, dtype=torch.bool)}
+            "action": action.float(), "reward": torch.randn(batch, length, generator=gen),
+            "is_first": is_first, "is_terminal": torch.zeros(batch, length, dtype=torch.bool),
+            "valid": torch.ones(batch, length, dtype=torch.bool)}
 
 
 class NaiveWorldModel(nn.Module):
@@ -130,13 +132,13 @@ def batches(args) -> list[dict[str, torch.Tensor]]:
     torch.manual_seed(SEED)
     gen = torch.Generator().manual_seed(SEED)
     return [{k: v.to(args.device) for k, v in make_batch(
-        args.obs, gen, args.length, args.actions).items()} for _ in range(2)]
+        args.obs, gen, args.length, args.actions, args.batch).items()} for _ in range(2)]
 
 
 def build(args, run: str):
     """(update function, parameter counts per part)."""
     config = load([args.algo, args.preset] + (["p2e"] if run == "p2e" else []),
-                  [f"batch_size={BATCH}", f"batch_length={args.length}"]
+                  [f"batch_size={args.batch}", f"batch_length={args.length}"]
                   + (["compile=inductor"] if run == "compiled" else []))
     if run == "naive":
         model = NaiveWorldModel(args.obs, config, args.actions).to(args.device)
@@ -200,10 +202,11 @@ def sheeprl_version(python: str) -> str | None:
 def worker_command(args, run: str) -> list[str]:
     if run == "sheeprl":  # -P: scripts/ (the script's folder) is not put on its sys.path
         return [args.sheeprl_python, "-P", str(SHEEPRL_WORKER), "--threads", str(args.threads),
-                "--actions", str(args.actions), "--batch", str(BATCH),
+                "--actions", str(args.actions), "--batch", str(args.batch),
                 "--length", str(args.length)]
     return [sys.executable, "-m", "learner.bench", "--preset", args.preset, "--algo", args.algo,
-            "--obs", args.obs, "--length", str(args.length), "--device", args.device,
+            "--obs", args.obs, "--length", str(args.length), "--batch", str(args.batch),
+            "--device", args.device,
             "--threads", str(args.threads), "--worker", run]
 
 
@@ -251,7 +254,7 @@ def bench(args) -> dict:
               "cpus": os.cpu_count(), "load_avg_1_5_15": os.getloadavg(),
               "preset": args.preset, "algo": args.algo, "obs": args.obs, "device": args.device,
               **({"gpu": torch.cuda.get_device_name()} if args.device.startswith("cuda") else {}),
-              "batch": [BATCH, args.length], "actions": args.actions, "threads": args.threads,
+              "batch": [args.batch, args.length], "actions": args.actions, "threads": args.threads,
               "warmup": args.warmup, "updates": args.updates, "runs": runs, **ratios,
               "target_full_over_naive": 1.0}
     if args.sheeprl:
@@ -263,7 +266,7 @@ def bench(args) -> dict:
 
 def report(result: dict) -> None:
     print(f"learner bench: {result['preset']} {result['algo']} {result['obs']}, batch "
-          f"{BATCH} x {result['batch'][1]}, {result['threads']} threads, {result['device']}, "
+          f"{result['batch'][0]} x {result['batch'][1]}, {result['threads']} threads, {result['device']}, "
           f"{result['warmup']} warm-up + "
           f"{result['updates']} timed updates, torch {result['torch']}")
     print(f"{'run':<7} {'median s':>9} {'IQR s':>7} {'peak RSS MB':>12} {'base MB':>8} "
@@ -318,11 +321,13 @@ def find_sheeprl(parser, args, given: bool) -> None:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m learner.bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--preset", default="XS", choices=("tiny", "XS", "S", *PAPER_ACTIONS))
+    parser.add_argument("--preset", default="XS",
+                        choices=("tiny", "XS", "S", *PAPER_ACTIONS, *RUN_PRESETS))
     parser.add_argument("--algo", choices=("dreamerv2", "dreamerv3"),
                         help="dreamerv3; a paper preset: dreamerv2")
     parser.add_argument("--obs", default="pixels", choices=tuple(OBS))
     parser.add_argument("--length", type=int, help="batch length (64; a paper preset: 50)")
+    parser.add_argument("--batch", type=int, help=f"batch size ({BATCH}; a run preset: its own)")
     parser.add_argument("--runs", default="naive,full,p2e",
                         help=f"which configurations to time, of {','.join(RUNS)}")
     parser.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
@@ -336,9 +341,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--profile", action="store_true", help="profile one update instead")
     parser.add_argument("--worker", choices=RUNS, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    tiny, paper = args.preset == "tiny", args.preset in PAPER_ACTIONS
+    tiny, paper = args.preset in ("tiny", *RUN_PRESETS), args.preset in PAPER_ACTIONS
     args.algo = args.algo or ("dreamerv2" if paper else "dreamerv3")
-    args.length = args.length or (50 if paper else 64)
+    own = load([args.preset]) if args.preset in RUN_PRESETS else None
+    if own is not None:
+        args.obs = RUN_PRESETS[args.preset]
+    if args.length is None:
+        args.length = 50 if paper else own.batch_length if own else 64
+    if args.batch is None:
+        args.batch = own.batch_size if own else BATCH
+    if args.length < 1 or args.batch < 1:
+        parser.error("--length and --batch must be at least 1")
     args.actions = PAPER_ACTIONS.get(args.preset, 7)
     args.runs = args.runs.split(",")
     if not set(args.runs) <= set(RUNS):
