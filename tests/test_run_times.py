@@ -32,6 +32,13 @@ def test_a_finished_run_gives_its_row_and_an_unfinished_one_an_error(tmp_path):
     # 600 s = 10.0 min, 1200 updates / 600 s, mean of the last evaluation's successes
     assert f"| {tmp_path / 'done'} | fifo | 3 | 1 | 10.0 | 1000 | 1200 | 2.0 | 0.750 |" in result.stdout
 
+    curve = run("--curve", tmp_path / "done").stdout.splitlines()
+    assert curve[0].endswith("| mean success at each evaluation |") and curve[1].count("---") == 10
+    assert curve[2].endswith("| 0.750 | 0.75 |")
+
+    write_log(tmp_path / "no-evals", [r for r in records if r["kind"] != "eval"])
+    result = run(tmp_path / "no-evals")
+    assert result.returncode == 1 and "no evaluation" in result.stderr
     write_log(tmp_path / "running", records[:-1])
     result = run(tmp_path / "done", tmp_path / "running")
     assert result.returncode == 1 and "has not finished" in result.stderr and not result.stdout
