@@ -31,6 +31,7 @@ SUMMARY_METRICS = ["average_performance", "forgetting", "forward_transfer_paper"
 PER_TASK_METRICS = {"own_phase_best": "best in own phase", "final": "final",
                     "forgetting": "forgetting"}
 COMPARED_METRICS = ("average_performance", "forgetting")
+SPEED_ONLY = ("compile",)  # settings that change how fast a run goes, not what it computes
 
 
 class UnknownMethod(ValueError):
@@ -91,7 +92,7 @@ def build(run_dirs: list[Path], ref_dirs: list[Path] = (), performance: str = "s
             continue
         if config is not None and run.method in configs:
             first_dir, first = configs[run.method]
-            if changes := config_changes(first, config):
+            if changes := config_changes(first, config, ignore=SPEED_ONLY):
                 skipped.append({"run_dir": str(run_dir), "reason": f"its config.yaml differs from "
                                 f"{first_dir}'s ({'; '.join(changes[:3])}): one method, one config"})
                 continue

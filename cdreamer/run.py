@@ -54,6 +54,7 @@ from replay_server.sampling import SAMPLINGS
 log = logging.getLogger("cdreamer")
 POLL_S = 0.1  # the loop's longest wait for a worker, the evaluator or the learner
 LEARNER_POLL_S = 0.5
+MAX_TRACEBACK = 256 * 1024  # characters of a failed learner's error kept in logs/learner.log
 
 
 class RunError(RuntimeError):
@@ -199,7 +200,8 @@ class Run:
         self.log.write({"kind": "status", "env_step": self.env_steps,
                         "event": "resumed" if evals else "started", "code": code_version(),
                         "replay_address": address,
-                        "replay_pid": self.server.pid if self.server else None})
+                        "replay_pid": self.server.pid if self.server else None,
+                        "time": time.time()})
 
     def _start_replay(self, cluster: bool) -> str:
         address = self.settings["replay_address"]
@@ -276,7 +278,7 @@ class Run:
         except grpc.RpcError as e:
             env_step = self.env_steps  # the last count the server gave
             log.warning("replay server unreachable while stopping: %s", e.code().name)
-        self.log.write({"kind": "status", "env_step": env_step, "event": event})
+        self.log.write({"kind": "status", "env_step": env_step, "event": event, "time": time.time()})
         try:
             if self.server is not None and env_step is not None:
                 self.replay.checkpoint()
@@ -351,12 +353,13 @@ class Run:
         return status
 
     def _learner_stopped(self, error: ray.exceptions.RayError) -> RunError:
-        """The one-line error; the learner's whole traceback goes to logs/learner.log."""
+        """The one-line error; the learner's traceback (its last MAX_TRACEBACK characters) goes
+        to logs/learner.log."""
         path = self.dir / "logs" / "learner.log"
+        text = re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", str(error))[-MAX_TRACEBACK:]  # Ray's colours
         try:
             path.parent.mkdir(exist_ok=True)
-            with open(path, "a") as f:
-                text = re.sub(r"\x1b\[[0-9;]*m", "", str(error))  # Ray's terminal colours
+            with open(path, "a", encoding="utf-8", errors="backslashreplace") as f:
                 f.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} the learner stopped:\n{text}\n")
         except OSError as e:
             log.warning("cannot write %s: %s", path, e)

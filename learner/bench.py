@@ -325,7 +325,7 @@ def main(argv: list[str] | None = None) -> None:
                         choices=("tiny", "XS", "S", *PAPER_ACTIONS, *RUN_PRESETS))
     parser.add_argument("--algo", choices=("dreamerv2", "dreamerv3"),
                         help="dreamerv3; a paper preset: dreamerv2")
-    parser.add_argument("--obs", default="pixels", choices=tuple(OBS))
+    parser.add_argument("--obs", choices=tuple(OBS), help="pixels (a run preset: its own)")
     parser.add_argument("--length", type=int, help="batch length (64; a paper preset: 50)")
     parser.add_argument("--batch", type=int, help=f"batch size ({BATCH}; a run preset: its own)")
     parser.add_argument("--runs", default="naive,full,p2e",
@@ -342,10 +342,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--worker", choices=RUNS, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     tiny, paper = args.preset in ("tiny", *RUN_PRESETS), args.preset in PAPER_ACTIONS
-    args.algo = args.algo or ("dreamerv2" if paper else "dreamerv3")
     own = load([args.preset]) if args.preset in RUN_PRESETS else None
-    if own is not None:
-        args.obs = RUN_PRESETS[args.preset]
+    if own is not None:  # a run preset fixes its loss settings and observations
+        for flag, given, its in (("--algo", args.algo, own.algo),
+                                 ("--obs", args.obs, RUN_PRESETS[args.preset])):
+            if given not in (None, its):
+                parser.error(f"{flag} {given}: {args.preset} is {its}")
+        args.algo, args.obs = own.algo, RUN_PRESETS[args.preset]
+    args.algo = args.algo or ("dreamerv2" if paper else "dreamerv3")
+    args.obs = args.obs or "pixels"
     if args.length is None:
         args.length = 50 if paper else own.batch_length if own else 64
     if args.batch is None:

@@ -135,15 +135,16 @@ def _keys(data: Mapping, where: str = "") -> set[str]:
         _keys(value, f"{where}{key}.") if isinstance(value, Mapping) else [f"{where}{key}"])}
 
 
-def config_changes(old: Mapping, new: Mapping, where: str = "") -> list[str]:
+def config_changes(old: Mapping, new: Mapping, where: str = "",
+                   ignore: Iterable[str] = ()) -> list[str]:
     """'key: old -> new' for every dotted key both hold whose value differs (a key only one
-    holds is a setting of another version, left out)."""
+    holds is a setting of another version, left out; so are the dotted keys in `ignore`)."""
     out = []
     for key, value in new.items():
-        if key not in old:
+        if key not in old or f"{where}{key}" in ignore:
             continue
         if isinstance(value, Mapping) and isinstance(old[key], Mapping):
-            out += config_changes(old[key], value, f"{where}{key}.")
+            out += config_changes(old[key], value, f"{where}{key}.", ignore)
         elif old[key] != value:
             out.append(f"{where}{key}: {old[key]!r} -> {value!r}")
     return out
@@ -155,6 +156,8 @@ def from_snapshot(snapshot: Mapping, overrides: Iterable[str] = (), path: Path =
     need not reproduce (issue 16 added loss settings whose defaults are DreamerV2's)."""
     if not isinstance(snapshot, Mapping):
         raise ValueError(f"expected a mapping of settings, got {type(snapshot).__name__}")
+    if isinstance(snapshot.get("compile"), bool):  # before it named a backend (issue 18)
+        snapshot = {**snapshot, "compile": "inductor" if snapshot["compile"] else "none"}
     data = yaml.safe_load(path.read_text())["defaults"]
     missing = sorted(_keys(data) - _keys(snapshot))
     if missing:

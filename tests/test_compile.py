@@ -10,7 +10,8 @@ takes minutes on these CPUs, too long for this suite).
 import pytest
 import torch
 
-from learner.config import load
+from cdreamer.report import SPEED_ONLY
+from learner.config import config_changes, from_snapshot, load
 from tests.test_learner_model import make_agent, make_batch
 
 
@@ -37,3 +38,12 @@ def test_compile_takes_only_its_named_backends():
         load(["dreamerv3"], ["compile=fast"])
     with pytest.raises(ValueError, match=r"compile: expected str, got True; choose from"):
         load(["dreamerv3"], ["compile=true"])  # its meaning before it named a backend
+
+
+def test_a_run_saved_when_compile_was_a_flag_still_resumes_and_reports_with_the_rest():
+    old = load(["minigrid3-cpu"]).to_dict()
+    for flag, backend in ((False, "none"), (True, "inductor")):
+        assert from_snapshot({**old, "compile": flag}).compile == backend
+    compiled = load(["minigrid3-cpu"], ["compile=inductor"]).to_dict()
+    assert config_changes(old, compiled) == ["compile: 'none' -> 'inductor'"]
+    assert config_changes(old, compiled, ignore=SPEED_ONLY) == []  # one method in a report

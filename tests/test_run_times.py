@@ -1,5 +1,6 @@
 """scripts/run_times.py: a run's wall time, updates and final success from its records."""
 
+import gzip
 import json
 import subprocess
 import sys
@@ -17,8 +18,9 @@ def write_log(path, records):
 
 def test_a_finished_run_gives_its_row_and_an_unfinished_one_an_error(tmp_path):
     records = [
-        {"kind": "run", "method": "fifo", "seed": 3, "time": 1000.0},
+        {"kind": "run", "method": "fifo", "seed": 3},
         {"kind": "status", "event": "started", "env_step": 0, "time": 1000.0},
+        {"kind": "train", "updates": 100, "env_step": 100, "time": 1100.0},
         {"kind": "train", "updates": 600, "env_step": 500, "time": 1300.0},
         {"kind": "status", "event": "resumed", "env_step": 500, "time": 1400.0},
         {"kind": "eval", "env_step": 1000, "task": "a", "success": 1.0},
@@ -29,11 +31,17 @@ def test_a_finished_run_gives_its_row_and_an_unfinished_one_an_error(tmp_path):
     write_log(tmp_path / "done", records)
     result = run(tmp_path / "done")
     assert result.returncode == 0, result.stderr
-    # 600 s = 10.0 min, 1200 updates / 600 s, mean of the last evaluation's successes
-    assert f"| {tmp_path / 'done'} | fifo | 3 | 1 | 10.0 | 1000 | 1200 | 2.0 | 0.750 |" in result.stdout
+    # started to finished: 600 s = 10.0 min; 1100 updates in the 500 s between train records;
+    # the mean of the last evaluation's successes
+    assert (f"| {tmp_path / 'done'} | fifo | 3 | 1 | start to finish | 10.0 | 1000 | 1200 | 2.2 "
+            f"| 0.750 |") in result.stdout
+    # a log from before status records had their time: the train records' span
+    untimed = [{k: v for k, v in r.items() if r["kind"] == "train" or k != "time"} for r in records]
+    write_log(tmp_path / "old", untimed)
+    assert "| train records (updates 100-1200) | 8.3 |" in run(tmp_path / "old").stdout
 
     curve = run("--curve", tmp_path / "done").stdout.splitlines()
-    assert curve[0].endswith("| mean success at each evaluation |") and curve[1].count("---") == 10
+    assert curve[0].endswith("| mean success at each evaluation |") and curve[1].count("---") == 11
     assert curve[2].endswith("| 0.750 | 0.75 |")
 
     write_log(tmp_path / "no-evals", [r for r in records if r["kind"] != "eval"])
@@ -42,5 +50,13 @@ def test_a_finished_run_gives_its_row_and_an_unfinished_one_an_error(tmp_path):
     write_log(tmp_path / "running", records[:-1])
     result = run(tmp_path / "done", tmp_path / "running")
     assert result.returncode == 1 and "has not finished" in result.stderr and not result.stdout
+    (tmp_path / "cut").mkdir()
+    (tmp_path / "cut" / "metrics.jsonl.gz").write_bytes(gzip.compress(b"{}\n" * 100)[:40])
+    result = run(tmp_path / "cut")
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    write_log(tmp_path / "null", [{**r, "success": None} if r["kind"] == "eval" else r
+                                  for r in records])
+    result = run(tmp_path / "null")
+    assert result.returncode == 1 and "malformed record" in result.stderr
     result = run(tmp_path / "nowhere")
     assert result.returncode == 1 and "no metrics.jsonl" in result.stderr
