@@ -96,7 +96,8 @@ def test_a_batch_needing_more_files_than_allowed_is_refused_and_leaks_none(seede
 def test_a_huge_num_batches_is_just_a_long_stream(seeded):
     server, client, stub = seeded
     # A whole stream first, so what the server makes once for sampling (its sampling threads
-    # and whatever they open) exists before the fds are counted (a CI run once counted 4 more).
+    # and whatever they open) exists before the fds are counted (a full-suite run once counted
+    # 4 more after the cancel).
     list(stub.SampleSequences(replay_pb2.SampleSequencesRequest(
         batch_size=4, sequence_length=8, num_batches=3)))
     fds = open_fds(server)
