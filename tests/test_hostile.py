@@ -26,6 +26,11 @@ def open_fds(server) -> int:
     return len(os.listdir(f"/proc/{server.proc.pid}/fd"))
 
 
+def fd_targets(server) -> list[str]:
+    fd_dir = f"/proc/{server.proc.pid}/fd"
+    return sorted(os.readlink(f"{fd_dir}/{fd}") for fd in os.listdir(fd_dir))
+
+
 def refused(call, code, *names, within=1.0):
     """Runs call, expects status `code` with every name in its details, in under `within` s."""
     start = time.monotonic()
@@ -109,7 +114,8 @@ def test_a_huge_num_batches_is_just_a_long_stream(seeded):
     deadline = time.monotonic() + 5
     while open_fds(server) > fds and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert open_fds(server) == fds  # the cancelled stream's batch files are closed
+    # the cancelled stream's batch files are closed
+    assert open_fds(server) == fds, fd_targets(server)
 
 
 @pytest.mark.parametrize("shape,names", [
