@@ -1,5 +1,6 @@
 """Requests meant to hurt: each gets a fast, specific status and costs the server nothing."""
 
+import contextlib
 import os
 import threading
 import time
@@ -22,13 +23,20 @@ def stub_for(server, message_mb=16):
     return replay_pb2_grpc.ReplayServiceStub(channel)
 
 
+def open_files(server) -> list[str]:
+    """The files of its data dir the server holds open (episodes, journal): what a leak keeps.
+    Sockets are left out: a client channel of an earlier test on a reused port reconnects when
+    its backoff says, whatever the server under test does."""
+    fd_dir, data = f"/proc/{server.proc.pid}/fd", str(server.data_dir.resolve())
+    targets = []
+    for fd in os.listdir(fd_dir):
+        with contextlib.suppress(FileNotFoundError):  # closed while listed
+            targets.append(os.readlink(f"{fd_dir}/{fd}"))
+    return sorted(t for t in targets if t.startswith(data))
+
+
 def open_fds(server) -> int:
-    return len(os.listdir(f"/proc/{server.proc.pid}/fd"))
-
-
-def fd_targets(server) -> list[str]:
-    fd_dir = f"/proc/{server.proc.pid}/fd"
-    return sorted(os.readlink(f"{fd_dir}/{fd}") for fd in os.listdir(fd_dir))
+    return len(open_files(server))
 
 
 def refused(call, code, *names, within=1.0):
@@ -100,11 +108,6 @@ def test_a_batch_needing_more_files_than_allowed_is_refused_and_leaks_none(seede
 
 def test_a_huge_num_batches_is_just_a_long_stream(seeded):
     server, client, stub = seeded
-    # A whole stream first, so what the server makes once for sampling (its sampling threads
-    # and whatever they open) exists before the fds are counted (a full-suite run once counted
-    # 4 more after the cancel).
-    list(stub.SampleSequences(replay_pb2.SampleSequencesRequest(
-        batch_size=4, sequence_length=8, num_batches=3)))
     fds = open_fds(server)
     stream = stub.SampleSequences(replay_pb2.SampleSequencesRequest(
         batch_size=4, sequence_length=8, num_batches=2**31 - 1))
@@ -115,7 +118,7 @@ def test_a_huge_num_batches_is_just_a_long_stream(seeded):
     while open_fds(server) > fds and time.monotonic() < deadline:
         time.sleep(0.05)
     # the cancelled stream's batch files are closed
-    assert open_fds(server) == fds, fd_targets(server)
+    assert open_fds(server) == fds, open_files(server)
 
 
 @pytest.mark.parametrize("shape,names", [
