@@ -341,7 +341,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--profile", action="store_true", help="profile one update instead")
     parser.add_argument("--worker", choices=RUNS, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    tiny, paper = args.preset in ("tiny", *RUN_PRESETS), args.preset in PAPER_ACTIONS
+    small, paper = args.preset in ("tiny", *RUN_PRESETS), args.preset in PAPER_ACTIONS
     own = load([args.preset]) if args.preset in RUN_PRESETS else None
     if own is not None:  # a run preset fixes its loss settings and observations
         for flag, given, its in (("--algo", args.algo, own.algo),
@@ -361,8 +361,8 @@ def main(argv: list[str] | None = None) -> None:
     args.runs = args.runs.split(",")
     if not set(args.runs) <= set(RUNS):
         parser.error(f"--runs: choose from {','.join(RUNS)}")
-    args.updates = (20 if tiny else 5) if args.updates is None else args.updates
-    args.warmup = (3 if tiny else 2) if args.warmup is None else args.warmup
+    args.updates = (20 if small else 5) if args.updates is None else args.updates
+    args.warmup = (3 if small else 2) if args.warmup is None else args.warmup
     if args.updates < 2 or args.warmup < 0:
         parser.error("--updates must be at least 2 (for the IQR), --warmup at least 0")
     given = args.sheeprl_python is not None
