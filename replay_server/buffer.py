@@ -46,8 +46,8 @@ from replay_server.index import Entry, Index
 from replay_server.rate_limiter import RateLimiter
 from replay_server.sampling import Catalog, start_positions
 from replay_server.staging import InsertStream, StagedEpisode
-from replay_server.storage import (DataDir, EpisodeLayout, Journal, JournalBroken, episode_file_ok,
-                                   episode_layout, fsync_dir, read_rows, remove_quietly,
+from replay_server.storage import (DataDir, EpisodeLayout, FileSyncer, Journal, JournalBroken,
+                                   episode_file_ok, episode_layout, fsync_dir, read_rows, remove_quietly,
                                    signature_from_json, signature_json, write_json_atomic)
 from replay_server.tensors import Signature
 
@@ -93,6 +93,7 @@ class ReplayBuffer:
         # them without opening a file, which for small episodes is most of a batch's cost.
         self.cached: dict[int, tuple[dict[str, np.ndarray], int]] = {}
         self.dir = DataDir(data_dir)
+        self.syncer = FileSyncer() if config.fsync else None  # staged files' fdatasync
         self._check_persistent_config()
         self.lock = threading.Lock()
         self.commit_lock = threading.Lock()
@@ -676,6 +677,8 @@ class ReplayBuffer:
             self.checkpoint()
         finally:
             self.journal.close()
+            if self.syncer is not None:
+                self.syncer.shutdown()
             with self.lock:
                 self.cache.give_back(sum(nbytes for _, nbytes in self.cached.values()))
                 self.cached.clear()

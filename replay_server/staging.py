@@ -8,6 +8,7 @@ stream, twice that over all open streams (ReplayBuffer.reserve_staging).
 import functools
 import threading
 import uuid
+from concurrent import futures
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -35,6 +36,8 @@ class StagedEpisode:
     # A copy for the buffer's cache, its bytes taken from the cache budget while it has room
     # (so staged copies count against --cache-mb too); None once the buffer owns it.
     arrays: dict[str, np.ndarray] | None
+    where: str  # its name in the stream, for errors found at commit
+    synced: futures.Future | None  # the file's fdatasync (durable tables), under way
 
 
 class InsertStream:
@@ -91,14 +94,14 @@ class InsertStream:
                 raise Unavailable("insert stream: already ended (cancelled or failed)")
             self.buffer.reserve_staging(layout.size, signature, where)
             try:
-                write_episode(path, fields, signature, layout, fsync=config.fsync)
+                synced = write_episode(path, fields, signature, layout, self.buffer.syncer)
             except OSError as e:
                 self.buffer.release_staging(layout.size)
                 raise disk_error(f"{where}: staging", e) from e
             self.signature = signature
             arrays = {name: np.array(a) for name, a in fields.items()} \
                 if self.buffer.cache.try_take(layout.size) else None
-            self.staged.append(StagedEpisode(path, entry, layout.size, arrays))
+            self.staged.append(StagedEpisode(path, entry, layout.size, arrays, where, synced))
             self.staged_bytes += layout.size
 
     def _check_fields_read(self, signature: Signature) -> None:
@@ -122,9 +125,18 @@ class InsertStream:
                     raise Unavailable("insert stream: already ended (cancelled or failed)")
                 if self.duplicate_of:  # decided once per stream, even if it leaves the window
                     return self.duplicate_of
+                self._wait_synced()
                 return self.buffer.commit(self)
             finally:
                 self._discard_locked()
+
+    def _wait_synced(self) -> None:
+        for item in self.staged:
+            try:
+                if item.synced is not None:
+                    item.synced.result()
+            except OSError as e:
+                raise disk_error(f"{item.where}: staging", e) from e
 
     def discard(self) -> None:
         with self._lock:

@@ -9,6 +9,7 @@ SIGTERM exit 0), and a restart holds exactly the acknowledged episodes.
 import subprocess
 import sys
 import threading
+import time
 
 import grpc
 import numpy as np
@@ -16,8 +17,10 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from replay_server.process import wait_listening
+from replay_server.storage import MAX_PENDING_SYNCS
 from tests.conftest import ServerProcess, make_episode
 from tests.faults import start_faulty_server  # noqa: F401 (a fixture)
+from tests.test_hostile import open_files
 
 CAPACITY = 100  # ten 10-step episodes: every insert below evicts
 
@@ -57,6 +60,7 @@ def assert_restart_holds(start, server, expected: dict) -> None:
 @pytest.mark.parametrize("rule,code,cause", [
     ({"op": "writev", "path": "incoming/", "errno": "ENOSPC"}, "RESOURCE_EXHAUSTED", "staging"),
     ({"op": "fdatasync", "path": "incoming/", "errno": "EIO"}, "UNAVAILABLE", "staging"),
+    ({"op": "close", "path": "incoming/", "errno": "EIO"}, "UNAVAILABLE", "staging"),
     ({"op": "rename", "path": "incoming/", "errno": "EIO"}, "UNAVAILABLE", "moving episodes"),
     ({"op": "fsync", "path": "/episodes", "errno": "EIO"}, "UNAVAILABLE", "moving episodes"),
     ({"op": "writev", "path": "journal-", "errno": "ENOSPC"}, "RESOURCE_EXHAUSTED", "journal"),
@@ -84,6 +88,40 @@ def test_a_failed_insert_step_rolls_back_completely(start_faulty_server, rule, c
     assert "failed" not in acknowledged and "after" in acknowledged
     assert server.stop() == 0
     assert_restart_holds(start_faulty_server, server, acknowledged)
+
+
+def test_a_commit_waits_for_its_staged_files_sync(start_faulty_server):
+    """Staged files are fdatasync'd on the syncer's threads while the stream goes on; the
+    commit (and so the acknowledgement) comes only after every one of them is on disk."""
+    server, client = full_server(start_faulty_server)
+    server.faults.set({"op": "fdatasync", "path": "incoming/", "delay": 1.0, "after": 1,
+                       "fired": "slow"})
+    start = time.monotonic()
+    client.insert([make_episode(10, np.random.default_rng(i)) for i in range(3)])
+    assert time.monotonic() - start >= 1.0
+    assert server.faults.has_fired("slow")
+    assert server.stop() == 0
+
+
+def test_files_waiting_for_their_sync_are_bounded(start_faulty_server):
+    """A slow disk holds at most MAX_PENDING_SYNCS staged files open (plus the one being
+    written), however many episodes a stream sends."""
+    server = start_faulty_server(capacity=10_000)
+    server.faults.set({"op": "fdatasync", "path": "incoming/", "delay": 0.02, "times": -1})
+    client = server.client()
+    done = threading.Event()
+    most = 0
+    sender = threading.Thread(target=lambda: (client.insert(
+        [make_episode(10, np.random.default_rng(i)) for i in range(150)]), done.set()))
+    sender.start()
+    while not done.is_set() and sender.is_alive():
+        most = max(most, sum("/incoming/" in f for f in open_files(server)))
+        time.sleep(0.005)
+    sender.join()
+    assert done.is_set()
+    assert MAX_PENDING_SYNCS // 2 <= most <= MAX_PENDING_SYNCS + 1, most
+    assert client.info()["num_episodes"] == 150
+    assert server.stop() == 0
 
 
 def test_an_undo_that_fails_stops_writing_safely(start_faulty_server):
