@@ -27,7 +27,8 @@ server is filled to capacity before timing, so every timed insert evicts.
 MB = 1e6 bytes of array payload. Sample latency: the wait for each next batch of a
 stream whose reader does nothing else.
 
-The soak is described in `soak`'s docstring.
+The soak is described in `soak`'s docstring; `replay_server.bench_cpu` measures what an
+insert's MB costs in CPU beside raw gRPC's (the no-fsync insert's limit on a 2-core machine).
 """
 
 import argparse
@@ -152,12 +153,17 @@ def _writer(address, kind, per_call, duration, seed, barrier, results):
                      nbytes(pool[0])))
 
 
-def run_writers(address: str, kind: str, writers: int, per_call: int, duration: float) -> dict:
-    barrier, results = _CTX.Barrier(writers), _CTX.Queue()
+def run_writers(address: str, kind: str, writers: int, per_call: int, duration: float,
+                during: Callable[[], None] | None = None) -> dict:
+    """`writers` processes inserting for `duration` s; `during` runs here once they start."""
+    barrier, results = _CTX.Barrier(writers + 1), _CTX.Queue()
     procs = [_CTX.Process(target=_writer, args=(address, kind, per_call, duration, seed,
                                                 barrier, results)) for seed in range(writers)]
     for p in procs:
         p.start()
+    barrier.wait(timeout=120)
+    if during is not None:
+        during()
     out = [results.get(timeout=duration + 120) for _ in procs]
     for p in procs:
         p.join()

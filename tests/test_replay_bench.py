@@ -2,9 +2,12 @@
 before the figure in every round and reports the median of the per-round ratios (not a ratio of
 medians or means), checked on measurements that return set values."""
 
+import os
+import time
+
 import pytest
 
-from replay_server import bench
+from replay_server import bench, bench_cpu
 
 
 def test_interleave_pairs_each_figure_with_the_baseline_just_before_it():
@@ -30,3 +33,23 @@ def test_interleave_pairs_each_figure_with_the_baseline_just_before_it():
 
 def test_interleave_defaults_to_the_bench_rounds():
     assert len(bench.interleave(lambda: 2.0, lambda: 1.0)["rounds"]) == bench.ROUNDS == 3
+
+
+def test_cpu_windows_count_the_cores_a_busy_loop_keeps_busy():
+    window = bench_cpu.Window(os.getpid())
+    window.start()
+    end = time.process_time() + 0.3
+    while time.process_time() < end:
+        pass
+    result = window.stop()
+    # one thread spun the whole window; other processes may add to the machine's count
+    assert result["server_cores"] == pytest.approx(1.0, abs=0.25)
+    assert result["busy_cores"] >= result["server_cores"] - 0.1
+    cpu = bench_cpu.with_cpu(500.0, {**result, "busy_cores": 1.5, "server_cores": 0.5})
+    assert cpu["cpu_ms_per_MB"] == pytest.approx(3.0) and cpu["server_cpu_ms_per_MB"] == 1.0
+
+
+def test_bench_cpu_refuses_too_short_a_window(capsys):
+    with pytest.raises(SystemExit):
+        bench_cpu.main(["--seconds", "1"])
+    assert "--seconds must be >= 2" in capsys.readouterr().err
