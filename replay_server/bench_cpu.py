@@ -1,28 +1,31 @@
-"""`python -m replay_server.bench_cpu [--seconds 6] [--out docs/bench/replay_server_cpu.json]`
+"""`python -m replay_server.bench_cpu [--seconds 6] [--rounds 3] [--out docs/bench/replay_server_cpu.json]`
 
-Where the CPU of a `--no-fsync` pixel insert goes, beside plain grpcio streaming the same
-bytes: for each, the machine's busy cores (/proc/stat, over a window inside the timed run),
-the MB/s, and so the CPU milliseconds one MB costs over every process (client and server),
-plus the replay server process's own share. On a machine whose cores the clients share with
-the server (the 2-core machines here) MB/s can reach at most cores / CPU-per-MB, which says
-how far the insert's ratio to raw gRPC (`bench`'s headline) can go without costing less CPU.
-Same setting as the headline: FIFO server filled to capacity, 2 writer processes x 8 episodes
-per call; raw: one stream of 1 MiB messages. Busy cores are machine-wide, so run it on a quiet
-machine; the report records the load average before it.
+What a MB of a `--no-fsync` pixel insert, and of sampling pixel batches, costs in CPU beside
+plain grpcio streaming 1 MiB messages the same way: for each, the machine's busy cores
+(/proc/stat, over a window inside the timed run), the MB/s, and so the CPU milliseconds one MB
+costs over every process (client and server), plus the replay server process's own share. On a
+machine whose cores the clients share with the server (the 2-core machines here) MB/s can reach
+at most cores / CPU-per-MB, which says how far each ratio to raw gRPC (`bench`'s headlines) can
+go without costing less CPU. Same settings as the headlines: FIFO servers filled to capacity, 2
+writer processes x 8 episodes per call, one prefetching client sampling 16 x 64 batches; raw:
+one stream of 1 MiB messages. Busy cores are machine-wide, so run it on a quiet machine; the
+report records the load average before it.
 """
 
 import argparse
+import contextlib
 import os
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from tqdm import tqdm
 
 from replay_server.bench import (CAPACITY, HEADLINE_PER_CALL, HEADLINE_WRITERS, fill, machine,
-                                 publish, raw_grpc, raw_stream_up, run_writers, server_process,
-                                 table)
+                                 measure_sample, publish, raw_grpc, raw_stream_down,
+                                 raw_stream_up, run_writers, server_process, table)
 
 _TICK = os.sysconf("SC_CLK_TCK")
 
@@ -65,20 +68,26 @@ def with_cpu(MBps: float, window: dict) -> dict:
     return out
 
 
-def measure_raw(seconds: float) -> dict:
+def measure_raw(direction: Callable, seconds: float) -> dict:
     with raw_grpc() as calls:
         window = Window()
         window.start()
-        MBps = raw_stream_up(*calls, seconds)
+        MBps = direction(*calls, seconds)
         return with_cpu(MBps, window.stop())
+
+
+@contextlib.contextmanager
+def full_server():
+    flags = ("--admission", "fifo", "--sampling", "uniform", "--no-fsync")
+    with server_process(CAPACITY["pixel"], *flags) as server:
+        fill(server.address, "pixel")
+        yield server
 
 
 def measure_insert(seconds: float) -> dict:
     """The writers' MB/s; the CPU from half a second after they start to half a second
     before they stop."""
-    flags = ("--admission", "fifo", "--sampling", "uniform", "--no-fsync")
-    with server_process(CAPACITY["pixel"], *flags) as server:
-        fill(server.address, "pixel")
+    with full_server() as server:
         window, stopped = Window(server.proc.pid), {}
 
         def during():
@@ -92,24 +101,42 @@ def measure_insert(seconds: float) -> dict:
         return with_cpu(MBps, stopped)
 
 
+def measure_sampling(seconds: float) -> dict:
+    with full_server() as server:
+        window = Window(server.proc.pid)
+        window.start()
+        MBps = measure_sample(server.address, seconds)["MBps"]
+        return with_cpu(MBps, window.stop())
+
+
+# figure: (its limit, measure)
+PAIRS = {"insert pixel no-fsync": ("raw gRPC client->server",
+                                   lambda s: measure_raw(raw_stream_up, s), measure_insert),
+         "sample pixel": ("raw gRPC server->client",
+                          lambda s: measure_raw(raw_stream_down, s), measure_sampling)}
+
+
 def run(seconds: float, rounds: int) -> dict:
     load_before = os.getloadavg()
-    cases = {"raw gRPC client->server": [], "insert pixel no-fsync": []}
-    with tqdm(total=2 * rounds, desc="bench_cpu", file=sys.stderr) as bar:
+    cases = {name: [] for figure, (limit, _, _) in PAIRS.items() for name in (limit, figure)}
+    with tqdm(total=4 * rounds, desc="bench_cpu", file=sys.stderr) as bar:
         for _ in range(rounds):
-            for case, measure in zip(cases, (measure_raw, measure_insert)):
-                bar.set_postfix_str(case)
-                os.sync()
-                cases[case].append(measure(seconds))
-                bar.update()
+            for figure, (limit, measure_limit, measure) in PAIRS.items():
+                for case, how in ((limit, measure_limit), (figure, measure)):
+                    bar.set_postfix_str(case)
+                    os.sync()
+                    cases[case].append(how(seconds))
+                    bar.update()
 
     def median(case: str, key: str) -> float:
         return statistics.median(r[key] for r in cases[case])
 
     cores = len(os.sched_getaffinity(0))
-    ceiling = cores / median("insert pixel no-fsync", "cpu_ms_per_MB") * 1e3
-    return {"cases": cases, "cores": cores, "insert_ceiling_MBps": ceiling,
-            "insert_ceiling_over_raw": ceiling / median("raw gRPC client->server", "MBps"),
+    ceilings = {}
+    for figure, (limit, _, _) in PAIRS.items():
+        MBps = cores / median(figure, "cpu_ms_per_MB") * 1e3
+        ceilings[figure] = {"MBps": MBps, "over_limit": MBps / median(limit, "MBps")}
+    return {"cases": cases, "cores": cores, "ceilings": ceilings,
             "settings": {"seconds": seconds, "rounds": rounds, "writers": HEADLINE_WRITERS,
                          "episodes_per_call": HEADLINE_PER_CALL},
             "machine": {**machine(), "load_before": load_before}}
@@ -119,11 +146,11 @@ def render(report: dict) -> str:
     rows = [[case, i + 1, r["MBps"], f"{r['busy_cores']:.2f}", f"{r['cpu_ms_per_MB']:.2f}",
              f"{r['server_cpu_ms_per_MB']:.2f}" if "server_cpu_ms_per_MB" in r else "-"]
             for case, rs in report["cases"].items() for i, r in enumerate(rs)]
+    lines = [f"at {report['cores']} cores, {figure}'s median CPU per MB allows at most "
+             f"{c['MBps']:.0f} MB/s: {c['over_limit']:.2f} of {PAIRS[figure][0]}'s median MB/s"
+             for figure, c in report["ceilings"].items()]
     return table("CPU per MB (machine-wide busy cores / MB/s)", ["case", "round", "MB/s",
-                 "busy cores", "CPU ms/MB", "server CPU ms/MB"], rows) + (
-        f"\n\nat {report['cores']} cores the insert's median CPU per MB allows at most "
-        f"{report['insert_ceiling_MBps']:.0f} MB/s: {report['insert_ceiling_over_raw']:.2f} of "
-        "the raw stream's median MB/s")
+                 "busy cores", "CPU ms/MB", "server CPU ms/MB"], rows) + "\n\n" + "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> None:
