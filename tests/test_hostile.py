@@ -114,11 +114,11 @@ def test_a_huge_num_batches_is_just_a_long_stream(seeded):
     for _ in range(3):
         next(stream)
     stream.cancel()
-    deadline = time.monotonic() + 5
-    while open_fds(server) > fds and time.monotonic() < deadline:
+    deadline = time.monotonic() + 30  # generous: a full suite on 2 cores once took over 5 s
+    while len(left := open_files(server)) > fds and time.monotonic() < deadline:
         time.sleep(0.05)
     # the cancelled stream's batch files are closed
-    assert open_fds(server) == fds, open_files(server)
+    assert len(left) == fds, left
 
 
 @pytest.mark.parametrize("shape,names", [
