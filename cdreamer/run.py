@@ -123,7 +123,7 @@ class Run:
 
     @classmethod
     def create(cls, config: Config, run_dir: str | Path, replay_address: str | None = None,
-               token: str | None = None) -> "Run":
+               token: str | None = None, replay_wait: float = 15.0) -> "Run":
         run_dir = Path(run_dir)
         if (run_dir / "metrics.jsonl").exists():
             raise ValueError(f"--run-dir: {run_dir} already holds a run; continue it with "
@@ -131,7 +131,7 @@ class Run:
         schedule = check(config)
         spec = check_spec(config, sequence_spec(list(schedule.tasks), config.run.obs_mode))
         if replay_address is not None:
-            _probe(replay_address, token).close()
+            _probe(replay_address, token, replay_wait).close()
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.yaml").write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
         (run_dir / "run.json").write_text(json.dumps({"replay_address": replay_address,
@@ -564,10 +564,10 @@ def bundle_strategy(index: int) -> PlacementGroupSchedulingStrategy | None:
         group, placement_group_bundle_index=index)
 
 
-def _probe(address: str, token: str | None) -> ReplayClient:
+def _probe(address: str, token: str | None, wait: float = 15.0) -> ReplayClient:
     client = ReplayClient(address, token=token)
     try:
-        client.wait_ready(15)
+        client.wait_ready(wait)
     except TimeoutError:
         client.close()
         raise ConnectionError(f"--replay-address: replay server at {address} unreachable") from None

@@ -44,8 +44,21 @@ def train_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", type=Path, help="default: runs/<first preset>-<time>")
     p.add_argument("--actors", type=int, help="actor workers (same as --set run.actors=A)")
     p.add_argument("--token", help="bearer token of the replay server")
+    p.add_argument("--replay-wait", type=_seconds, default=15.0, metavar="SECONDS",
+                   help="how long to wait for the --replay-address server to answer before "
+                   "failing (default: 15)")
     _common(p)
     return p
+
+
+def _seconds(value: str) -> float:
+    try:
+        seconds = float(value)
+    except ValueError:
+        seconds = float("nan")
+    if not seconds > 0:  # also rejects nan
+        raise argparse.ArgumentTypeError(f"expected seconds > 0, got {value!r}")
+    return seconds
 
 
 def resume_parser() -> argparse.ArgumentParser:
@@ -64,7 +77,8 @@ def train(argv: list[str] | None = None) -> None:
         f"{args.preset[0]}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
     try:
         config = load(args.preset, overrides)
-        run = Run.create(config, run_dir, replay_address=args.replay_address, token=args.token)
+        run = Run.create(config, run_dir, replay_address=args.replay_address, token=args.token,
+                         replay_wait=args.replay_wait)
     except (ValueError, ConnectionError) as e:
         p.exit(2, f"{p.prog}: error: {e}\n")  # the message names the field; no usage dump
     _drive(p, run, args)

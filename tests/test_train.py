@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from cdreamer import cli
 from cdreamer.records import RECORD_KEYS, read_records
 from cdreamer.run import code_version
 
@@ -246,9 +247,27 @@ def test_a_worker_that_keeps_dying_fails_the_run_in_one_line(tmp_path, log):
     assert records(run_dir, "status")[-1]["event"] == "failed"
 
 
-def test_bad_config_and_unreachable_replay_server_are_one_clear_message(tmp_path):
+def test_bad_config_and_unreachable_replay_server_are_one_clear_message(tmp_path, capsys):
+    def nothing_written():
+        assert not (tmp_path / "run" / "metrics.jsonl").exists()  # nothing was started
+        assert not (tmp_path / "run" / "config.yaml").exists()  # nor written
+
+    # The command line itself, in its own process: exit status and stderr.
     for args, message in [
         (["--set", "run.actors=0"], "run.actors: invalid value 0"),
+        (["--replay-address", "127.0.0.1:9", "--replay-wait", "1"],
+         "replay server at 127.0.0.1:9 unreachable"),
+    ]:
+        result = subprocess.run([sys.executable, "-m", "cdreamer", "train", "--run-dir",
+                                 str(tmp_path / "run"), *args], capture_output=True, text=True,
+                                timeout=120)
+        assert result.returncode == 2 and message in result.stderr, result.stderr
+        assert "Traceback" not in result.stderr
+        nothing_written()
+
+    # The rest in this process (each a subprocess would spend seconds importing): the same
+    # entry point, exit status and message.
+    for args, message in [
         (["--set", "run.tasks=[MiniGrid-Nope-v0]"], "run.steps_per_task: 3 values for 1 tasks"),
         (["--set", "run.tasks=[MiniGrid-Nope-v0]", "run.steps_per_task=[1000]"],
          "run.tasks: 'MiniGrid-Nope-v0' cannot be made"),
@@ -259,15 +278,15 @@ def test_bad_config_and_unreachable_replay_server_are_one_clear_message(tmp_path
         (["--preset", "minihack4-cpu", "--set", "model.grid_values=16"],
          "model.grid_values: 16, but the tasks' symbolic observations take 128 values"),
         (["--log-level", "loud"], "--log-level"),
-        (["--replay-address", "127.0.0.1:9"], "replay server at 127.0.0.1:9 unreachable"),
+        (["--replay-address", "127.0.0.1:9", "--replay-wait", "0"],
+         "argument --replay-wait: expected seconds > 0, got '0'"),
     ]:
-        result = subprocess.run([sys.executable, "-m", "cdreamer", "train", "--run-dir",
-                                 str(tmp_path / "run"), *args], capture_output=True, text=True,
-                                timeout=120)
-        assert result.returncode != 0 and message in result.stderr, result.stderr
-        assert "Traceback" not in result.stderr
-        assert not (tmp_path / "run" / "metrics.jsonl").exists()  # nothing was started
-        assert not (tmp_path / "run" / "config.yaml").exists(), args  # nor written
+        with pytest.raises(SystemExit) as exited:
+            cli.main(["train", "--run-dir", str(tmp_path / "run"), *args])
+        stderr = capsys.readouterr().err
+        assert exited.value.code == 2 and message in stderr, (args, stderr)
+        assert "Traceback" not in stderr
+        nothing_written()
 
 
 def test_a_replay_server_that_dies_mid_run_ends_it_in_one_line_with_a_failed_record(tmp_path):
