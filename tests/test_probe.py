@@ -4,13 +4,16 @@ trained on the other, on the same random-action episodes; bad run dirs are one c
 import json
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import numpy as np
+import pytest
 import torch
 import yaml
 
 from actors.envs import sequence_spec
 from actors.schedule import expand_tasks
+from cdreamer import cli
 from cdreamer.probe import probe_episodes
 from learner.agent import Agent
 from learner.config import load
@@ -83,18 +86,33 @@ def test_each_model_predicts_the_task_it_was_trained_on_best(tmp_path):
     assert json.loads((tmp_path / "again.json").read_text()) == rows  # seeded: same figures
 
 
-def test_bad_run_dirs_are_one_clear_error(tmp_path):
+def probe_here(capsys, *args) -> SimpleNamespace:
+    """`cdreamer probe` failing in this process (each command would spend seconds importing):
+    its exit status and stderr, a sys.exit message included as Python would print it."""
+    threads = torch.get_num_threads()  # main() sets one thread
+    try:
+        with pytest.raises(SystemExit) as exited:
+            cli.main(["probe", *map(str, args)])
+    finally:
+        torch.set_num_threads(threads)
+    code, stderr = exited.value.code, capsys.readouterr().err
+    if isinstance(code, str):
+        code, stderr = 1, stderr + code + "\n"
+    return SimpleNamespace(returncode=code, stderr=stderr)
+
+
+def test_bad_run_dirs_are_one_clear_error(tmp_path, capsys):
     cfg = config()
     empty = tmp_path / "empty"
     empty.mkdir()
-    done = cdreamer_probe(empty)
+    done = cdreamer_probe(empty)  # the command itself
     assert done.returncode != 0 and "RUN_DIR" in done.stderr and "no config.yaml" in done.stderr
     assert "Traceback" not in done.stderr
 
     no_checkpoint = tmp_path / "fresh"
     no_checkpoint.mkdir()
     (no_checkpoint / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict()))
-    done = cdreamer_probe(no_checkpoint)
+    done = probe_here(capsys, no_checkpoint)
     assert done.returncode != 0 and "no checkpoint yet" in done.stderr
 
     (no_checkpoint / "checkpoints").mkdir()
@@ -105,10 +123,10 @@ def test_bad_run_dirs_are_one_clear_error(tmp_path):
     other_cfg = load(["minigrid3-cpu"], ['run.tasks=["MiniGrid-DoorKey-5x5-v0"]',
                                          "run.steps_per_task=[1000]"])
     (other / "config.yaml").write_text(yaml.safe_dump(other_cfg.to_dict()))
-    done = cdreamer_probe(no_checkpoint, other)
+    done = probe_here(capsys, no_checkpoint, other)
     assert done.returncode != 0 and "run.tasks" in done.stderr and "differs" in done.stderr
 
-    done = cdreamer_probe(no_checkpoint, "--episodes", 0)
+    done = probe_here(capsys, no_checkpoint, "--episodes", 0)
     assert done.returncode != 0 and "--episodes" in done.stderr
     assert not (tmp_path / "probe.json").exists()
 

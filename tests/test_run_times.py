@@ -1,14 +1,36 @@
 """scripts/run_times.py: a run's wall time, updates and final success from its records."""
 
 import gzip
+import importlib.util
 import json
 import subprocess
 import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "run_times.py"
+spec = importlib.util.spec_from_file_location("run_times", SCRIPT)
+run_times = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(run_times)
 
 
-def run(*args):
-    return subprocess.run([sys.executable, "scripts/run_times.py", *map(str, args)],
+def script(*args):
+    """The script as a command, in its own process."""
+    return subprocess.run([sys.executable, str(SCRIPT), *map(str, args)],
                           capture_output=True, text=True, timeout=60)
+
+
+@pytest.fixture
+def run(capsys):
+    """run(*args): the script's main in this process (each command would spend a second or
+    two importing), as a result like script()'s."""
+    def call(*args):
+        returncode = run_times.main(list(map(str, args)))
+        out, err = capsys.readouterr()
+        return SimpleNamespace(returncode=returncode, stdout=out, stderr=err)
+    return call
 
 
 def write_log(path, records):
@@ -16,7 +38,7 @@ def write_log(path, records):
     (path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
 
 
-def test_a_finished_run_gives_its_row_and_an_unfinished_one_an_error(tmp_path):
+def test_a_finished_run_gives_its_row_and_an_unfinished_one_an_error(tmp_path, run):
     records = [
         {"kind": "run", "method": "fifo", "seed": 3},
         {"kind": "status", "event": "started", "env_step": 0, "time": 1000.0},
@@ -29,12 +51,14 @@ def test_a_finished_run_gives_its_row_and_an_unfinished_one_an_error(tmp_path):
         {"kind": "status", "event": "finished", "env_step": 1000, "time": 1600.0},
     ]
     write_log(tmp_path / "done", records)
-    result = run(tmp_path / "done")
+    result = script(tmp_path / "done")
     assert result.returncode == 0, result.stderr
     # started to finished: 600 s = 10.0 min; 1100 updates in the 500 s between train records;
     # the mean of the last evaluation's successes
-    assert (f"| {tmp_path / 'done'} | fifo | 3 | 1 | start to finish | 10.0 | 1000 | 1200 | 2.2 "
-            f"| 0.750 |") in result.stdout
+    row = (f"| {tmp_path / 'done'} | fifo | 3 | 1 | start to finish | 10.0 | 1000 | 1200 | 2.2 "
+           f"| 0.750 |")
+    assert row in result.stdout
+    assert run(tmp_path / "done").stdout == result.stdout
     # a log from before status records had their time: the train records' span
     untimed = [{k: v for k, v in r.items() if r["kind"] == "train" or k != "time"} for r in records]
     write_log(tmp_path / "old", untimed)

@@ -37,7 +37,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")  # one head for the file: each sweep is its own Ray job
 def cluster():
     port = free_port()
     address = f"127.0.0.1:{port}"
@@ -63,7 +63,7 @@ def sweep(directory, address, *extra):
 
 
 def test_two_trials_complete_a_rerun_skips_them_and_a_failing_trial_is_retried_once(
-        cluster, tmp_path):
+        cluster, tmp_path, capsys):
     result = sweep(tmp_path / "s", cluster, "--seeds", "0-1", "--set", *TRIAL)
     assert result.returncode == 0, result.stderr
     assert "2 of 2 trials done (0 skipped" in result.stderr
@@ -89,9 +89,14 @@ def test_two_trials_complete_a_rerun_skips_them_and_a_failing_trial_is_retried_o
     assert "\x1b[" not in learner_log
     assert learner_log.count("the learner stopped:") == 2
     # Grid values 0..1 cannot embed Minigrid's object ids: refused before any trial starts.
-    refused = sweep(tmp_path / "g", cluster, "--seeds", "0", "--set", *TRIAL, "model.grid_values=2")
-    assert refused.returncode == 2 and "Traceback" not in refused.stderr
-    assert "model.grid_values: 2, but the tasks' symbolic observations take 11" in refused.stderr
+    # (in this process: it is refused before Ray is joined)
+    with pytest.raises(SystemExit) as refused:
+        main(["--preset", "minigrid3-cpu", "--variants", "fifo", "--ray-address", cluster,
+              "--dir", str(tmp_path / "g"), "--no-progress", "--seeds", "0", "--set", *TRIAL,
+              "model.grid_values=2"])
+    stderr = capsys.readouterr().err
+    assert refused.value.code == 2 and "Traceback" not in stderr
+    assert "model.grid_values: 2, but the tasks' symbolic observations take 11" in stderr
     assert not (tmp_path / "g" / "fifo").exists()
 
 
@@ -119,7 +124,7 @@ def test_ctrl_c_or_sigterm_stops_every_trial_cleanly(cluster, tmp_path, sig):
     assert records[-1]["kind"] == "status" and records[-1]["event"] == "stopped"  # before the exit
 
 
-def test_seeds_and_variants_are_checked():
+def test_seeds_and_variants_are_checked(capsys):
     assert parse_seeds("0-2,7") == [0, 1, 2, 7]
     for bad in ("", "a-b", "1,1"):
         with pytest.raises(ValueError, match="--seeds"):
@@ -128,11 +133,11 @@ def test_seeds_and_variants_are_checked():
         ["p2e"], ["method=p2e+reservoir+recent", "replay.admission=reservoir", "replay.sampling=recent"])
     with pytest.raises(ValueError, match="'lifo' in 'lifo' is not an admission"):
         variant_overrides("lifo")
-    repeated = subprocess.run([sys.executable, "-m", "cdreamer", "sweep", "--preset",
-                               "minigrid3-cpu", "--seeds", "0", "--variants", "fifo,fifo"],
-                              capture_output=True, text=True, timeout=120)
-    assert repeated.returncode == 2 and "--variants: 'fifo,fifo'" in repeated.stderr
-    assert "Traceback" not in repeated.stderr
+    with pytest.raises(SystemExit) as repeated:
+        main(["--preset", "minigrid3-cpu", "--seeds", "0", "--variants", "fifo,fifo"])
+    stderr = capsys.readouterr().err
+    assert repeated.value.code == 2 and "--variants: 'fifo,fifo'" in stderr
+    assert "Traceback" not in stderr
 
 
 def test_the_paper_baselines_and_a_ten_times_budget_are_variants(tmp_path):
