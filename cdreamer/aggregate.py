@@ -5,6 +5,7 @@ permutation test of two methods' difference.
 NaN values (a metric undefined for a run) are left out; `n` says how many runs remain.
 """
 
+import functools
 import itertools
 import math
 
@@ -22,6 +23,17 @@ def summarize(values, reps: int = 1000, seed: int = 0, confidence: float = 0.95)
     if x.size == 0:
         return {"n": 0, "mean": math.nan, "std": math.nan, "iqm": math.nan, "ci": [math.nan] * 2,
                 "ci_is_range": False}
+    iqm, low, high = _iqm_interval(x.tobytes(), reps, seed, confidence)
+    return {"n": int(x.size), "mean": float(x.mean()),
+            "std": float(x.std(ddof=1)) if x.size > 1 else 0.0, "iqm": iqm,
+            "ci": [low, high], "ci_is_range": bool(x.size <= RANGE_UP_TO)}
+
+
+# Seeded, so a function of its arguments: remembered, as reports and the docs' results tables
+# summarize the same runs' values many times over (each bootstrap is ~0.5 s here).
+@functools.lru_cache(maxsize=4096)
+def _iqm_interval(data: bytes, reps: int, seed: int, confidence: float) -> tuple[float, float, float]:
+    x = np.frombuffer(data, dtype=float)
     iqm = lambda scores: np.array([rly_metrics.aggregate_iqm(scores)])  # noqa: E731
     # rliable 1.2 draws resamples from numpy's global RNG whatever random_state says: seed it
     # for this call and put it back.
@@ -32,10 +44,7 @@ def summarize(values, reps: int = 1000, seed: int = 0, confidence: float = 0.95)
             {"m": x[:, None]}, iqm, reps=reps, confidence_interval_size=confidence)
     finally:
         np.random.set_state(saved)
-    ci = [float(interval["m"][0, 0]), float(interval["m"][1, 0])]
-    return {"n": int(x.size), "mean": float(x.mean()),
-            "std": float(x.std(ddof=1)) if x.size > 1 else 0.0, "iqm": float(point["m"][0]),
-            "ci": ci, "ci_is_range": bool(x.size <= RANGE_UP_TO)}
+    return float(point["m"][0]), float(interval["m"][0, 0]), float(interval["m"][1, 0])
 
 
 RANGE_UP_TO = 4  # runs: up to here the 95 % bootstrap interval is the lowest and highest run

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from cdreamer import aggregate
 from cdreamer.aggregate import curve_band, permutation_test, summarize
 from cdreamer.metrics import IncompleteRun, curves_from_records, run_metrics, value_at
 from cdreamer.report import build, main
@@ -119,6 +120,7 @@ def test_summary_iqm_ci_and_mean_std():
     assert s["iqm"] == pytest.approx(np.mean([0.2, 0.3, 0.4, 0.5]))  # the middle half
     assert s["mean"] == pytest.approx(np.mean(values)) and s["std"] == pytest.approx(np.std(values, ddof=1))
     assert s["ci"][0] <= s["iqm"] <= s["ci"][1] and s["ci"][1] - s["ci"][0] > 0.05
+    aggregate._iqm_interval.cache_clear()  # bootstrapped again, not remembered
     assert summarize(values, reps=1000, seed=0) == s  # seeded ...
     assert summarize(values, reps=1000, seed=1)["ci"] != s["ci"]  # ... by this seed
     assert summarize([math.nan, 0.5])["n"] == 1 and summarize([math.nan])["n"] == 0
