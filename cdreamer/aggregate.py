@@ -23,6 +23,8 @@ def summarize(values, reps: int = 1000, seed: int = 0, confidence: float = 0.95)
     if x.size == 0:
         return {"n": 0, "mean": math.nan, "std": math.nan, "iqm": math.nan, "ci": [math.nan] * 2,
                 "ci_is_range": False}
+    if not isinstance(seed, int):  # the memo below holds only seeded, repeatable results
+        raise TypeError(f"seed: an int, got {seed!r}")
     iqm, low, high = _iqm_interval(x.tobytes(), reps, seed, confidence)
     return {"n": int(x.size), "mean": float(x.mean()),
             "std": float(x.std(ddof=1)) if x.size > 1 else 0.0, "iqm": iqm,

@@ -137,6 +137,7 @@ class Run:
         (run_dir / "run.json").write_text(json.dumps({"replay_address": replay_address,
                                                       "token": token, "id": secrets.token_hex(6)}))
         run = cls(run_dir, config, spec)
+        run.settings["replay_wait"] = replay_wait
         phases = schedule.phases
         with RunLog(run_dir) as records:
             records.write({"kind": "run", "method": method_label(config), "seed": config.seed,
@@ -226,7 +227,7 @@ class Run:
                 raise RunError(f"{e} (log: {self.dir / 'logs' / 'replay_server.log'})") from None
             if cluster:  # reachable from the other nodes
                 address = f"{ray.util.get_node_ip_address()}:{address.rsplit(':', 1)[1]}"
-        self.replay = _probe(address, self.settings["token"])
+        self.replay = _probe(address, self.settings["token"], self.settings.get("replay_wait", 15.0))
         return address
 
     def _env_steps(self) -> int:
@@ -570,7 +571,8 @@ def _probe(address: str, token: str | None, wait: float = 15.0) -> ReplayClient:
         client.wait_ready(wait)
     except TimeoutError:
         client.close()
-        raise ConnectionError(f"--replay-address: replay server at {address} unreachable") from None
+        raise ConnectionError(f"--replay-address: replay server at {address} unreachable "
+                              f"(waited {wait:g} s, --replay-wait)") from None
     return client
 
 

@@ -11,6 +11,7 @@ run dir that `cdreamer resume` continues.
 import argparse
 import datetime
 import logging
+import math
 import signal
 import sys
 import threading
@@ -30,6 +31,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-cpus", type=int, help="CPUs of a locally started Ray (default: all)")
     p.add_argument("--no-progress", dest="progress", action="store_false",
                    help="no progress bar (logs only)")
+    p.add_argument("--replay-wait", type=_seconds, default=15.0, metavar="SECONDS",
+                   help="how long to wait for the --replay-address server to answer before "
+                   "failing (default: 15)")
     p.add_argument("--log-level", default="WARNING", type=str.upper,
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
 
@@ -44,9 +48,6 @@ def train_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", type=Path, help="default: runs/<first preset>-<time>")
     p.add_argument("--actors", type=int, help="actor workers (same as --set run.actors=A)")
     p.add_argument("--token", help="bearer token of the replay server")
-    p.add_argument("--replay-wait", type=_seconds, default=15.0, metavar="SECONDS",
-                   help="how long to wait for the --replay-address server to answer before "
-                   "failing (default: 15)")
     _common(p)
     return p
 
@@ -56,8 +57,8 @@ def _seconds(value: str) -> float:
         seconds = float(value)
     except ValueError:
         seconds = float("nan")
-    if not seconds > 0:  # also rejects nan
-        raise argparse.ArgumentTypeError(f"expected seconds > 0, got {value!r}")
+    if not 0 < seconds < math.inf:  # also rejects nan
+        raise argparse.ArgumentTypeError(f"expected finite seconds > 0, got {value!r}")
     return seconds
 
 
@@ -93,6 +94,7 @@ def resume(argv: list[str] | None = None) -> None:
         p.exit(2, f"{p.prog}: error: {e}\n")
     if args.replay_address:
         run.settings["replay_address"] = args.replay_address
+    run.settings["replay_wait"] = args.replay_wait
     _drive(p, run, args)
 
 

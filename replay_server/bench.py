@@ -10,7 +10,8 @@ ratios of pixel MB/s (`headline_ratios`), each on a fresh server filled to capac
 - sample, 16x64 batches read by one prefetching client, over the same stream server->client;
   target >= 0.70;
 - insert, fsync (durable), 2 writers x 8 episodes per call, over the disk's rate of writing
-  the same 1.2 MB files with an fdatasync each (`measure_disk`); target >= 0.85.
+  the same 1.2 MB files with an fdatasync each (`disk_limit`: the better of one by one and
+  overlapped as the server does); target >= 0.85.
 
 Each ratio takes ROUNDS (3) rounds of a fresh measurement of its limit and, right after it, of
 the figure (`interleave`; each measurement begins with os.sync(), so the write-back of earlier
@@ -65,6 +66,7 @@ from replay_server.client import ReplayClient
 from replay_server.embedding import EpisodeEmbedder
 from replay_server.index import Entry, Index
 from replay_server.proto import replay_pb2, replay_pb2_grpc
+from replay_server.syncer import FileSyncer
 
 T = 100
 OBS_SHAPES = {"pixel": (64, 64, 3), "symbolic": (7, 7, 3)}
@@ -192,17 +194,23 @@ def full_server(kind: str, fsync: bool, bar: tqdm):
         yield address
 
 
-def measure_sample(address: str, duration: float) -> dict:
+def measure_sample(address: str, duration: float, window=None) -> dict:
+    """`window` (bench_cpu.Window): started and stopped around the timed batches, its
+    figures left in `window.result`."""
     os.sync()  # else the kernel's write-back of the no-fsync inserts competes for the 2 cores
     with ReplayClient(address, max_message_bytes=MESSAGE_LIMIT) as client:
         stored = client.info()["num_episodes"]
         with client.sample(BATCH, LENGTH, prefetch=4) as batches:
             batch_bytes = nbytes(next(batches))  # stream open and warm
+            if window is not None:
+                window.start()
             count, start = 0, time.monotonic()
             while time.monotonic() < start + duration:
                 next(batches)
                 count += 1
             elapsed = time.monotonic() - start
+            if window is not None:
+                window.result = window.stop()
     return {"batches_per_s": count / elapsed, "MBps": count * batch_bytes / elapsed / MB,
             "batch_MB": batch_bytes / MB, "episodes_stored": stored}
 
@@ -294,28 +302,47 @@ def raw_MBps(key: str, duration: float) -> float:
 
 # ----- the disk: the other limit of a durable insert
 
-def measure_disk(duration: float, fsync: bool) -> float:
+def measure_disk(duration: float, fsync: bool, overlapped: bool = False) -> float:
     """MB/s of writing 1.2 MB pixel-episode files as the server does (writev, optional
-    fdatasync, rename), keeping CAPACITY of them, in a temp dir like the server's."""
+    fdatasync, rename), keeping CAPACITY of them, in a temp dir like the server's.
+    `overlapped` (with fsync): as a durable stream does since issue 18, each file handed to
+    a FileSyncer's threads while the next is written, renamed once its call's 8 are synced."""
     payload = os.urandom(nbytes(make_episode("pixel", np.random.default_rng(0))))
     data_dir = Path(tempfile.mkdtemp(prefix="replay-bench-disk-"))
     keep = CAPACITY["pixel"] // T
+    syncer = FileSyncer() if overlapped else None
     try:
         written, start = 0, time.monotonic()
         while time.monotonic() < start + duration:
-            path = data_dir / f"{written}.tmp"
-            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-            os.writev(fd, [payload])
-            if fsync:
-                os.fdatasync(fd)
-            os.close(fd)
-            os.rename(path, data_dir / f"{written}.ep")
-            if written >= keep:
-                (data_dir / f"{written - keep}.ep").unlink()
-            written += 1
+            call = []
+            for _ in range(HEADLINE_PER_CALL if overlapped else 1):
+                path = data_dir / f"{written + len(call)}.tmp"
+                fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+                os.writev(fd, [payload])
+                if syncer is not None:
+                    call.append((path, syncer.sync_and_close(fd, discarded=lambda: False)))
+                    continue
+                if fsync:
+                    os.fdatasync(fd)
+                os.close(fd)
+                call.append((path, None))
+            for path, synced in call:
+                if synced is not None:
+                    synced.result()
+                os.rename(path, data_dir / f"{written}.ep")
+                if written >= keep:
+                    (data_dir / f"{written - keep}.ep").unlink()
+                written += 1
         return written * len(payload) / (time.monotonic() - start) / MB
     finally:
+        if syncer is not None:
+            syncer.close()
         shutil.rmtree(data_dir, ignore_errors=True)
+
+
+def disk_limit(duration: float) -> float:
+    """The durable insert's limit: the better of writing the files one by one and overlapped."""
+    return max(measure_disk(duration, fsync=True), measure_disk(duration, True, overlapped=True))
 
 
 # ----- admission, in process
@@ -434,7 +461,7 @@ def headline_ratios(duration: float, bar: tqdm) -> list[dict]:
                          lambda: measure_sample(address, duration)["MBps"], bar)]
     with full_server("pixel", True, bar) as address:
         rows.append(headline(f"insert pixel fsync {calls}", "disk writev + fdatasync",
-                             DURABLE_TARGET, lambda: measure_disk(duration, fsync=True),
+                             DURABLE_TARGET, lambda: disk_limit(duration),
                              lambda: insert_MBps(address), bar))
     return rows
 
@@ -698,6 +725,7 @@ def render_soak(report: dict) -> str:
 # ----- the run and the report
 
 def run(quick: bool) -> dict:
+    load_at_start = os.getloadavg()
     duration = 1.0 if quick else 6.0
     per_calls = {"pixel": (1, 8, 32), "symbolic": (1,)}
     # raw, each kind's servers, admission x2, sample under inserts, eviction, disk, then
@@ -735,7 +763,8 @@ def run(quick: bool) -> dict:
         bar.update()
         bar.set_postfix_str("raw disk")
         report["disk"] = {"write_MBps": measure_disk(duration, fsync=False),
-                          "write_fdatasync_MBps": measure_disk(duration, fsync=True)}
+                          "write_fdatasync_MBps": measure_disk(duration, fsync=True),
+                          "write_fdatasync_overlapped_MBps": measure_disk(duration, True, True)}
         bar.update()
         report["ratios"] = headline_ratios(duration, bar)
     report["settings"] = {"duration_s": duration, "T": T, "obs_shapes": OBS_SHAPES,
@@ -744,7 +773,7 @@ def run(quick: bool) -> dict:
                           "message_limit_bytes": MESSAGE_LIMIT, "rounds": ROUNDS,
                           "headline_writers": HEADLINE_WRITERS,
                           "headline_episodes_per_call": HEADLINE_PER_CALL, "quick": quick}
-    report["machine"] = machine()
+    report["machine"] = {**machine(), "load_average_at_start": load_at_start}
     return report
 
 
@@ -752,7 +781,7 @@ def machine() -> dict:
     return {"cpu_count": os.cpu_count(), "cpus_usable": len(os.sched_getaffinity(0)),
             "platform": platform.platform(), "python": platform.python_version(),
             "grpcio": grpc.__version__, "protobuf": google.protobuf.__version__,
-            "numpy": np.__version__,
+            "numpy": np.__version__, "load_average": os.getloadavg(),
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat()}
 
 
@@ -780,7 +809,9 @@ def render(report: dict) -> str:
         table("raw disk, 1.2 MB files as the server writes them (one run; the durable "
               "insert's ratio below measures its own)", ["mode", "MB/s"],
               [["writev", report["disk"]["write_MBps"]],
-               ["writev + fdatasync", report["disk"]["write_fdatasync_MBps"]]]),
+               ["writev + fdatasync", report["disk"]["write_fdatasync_MBps"]],
+               ["writev + fdatasync overlapped (8 per call, 2 sync threads)",
+                report["disk"]["write_fdatasync_overlapped_MBps"]]]),
         table(f"sample {BATCH}x{LENGTH}, prefetch 4", ["kind", "batches/s", "MB/s", "MB/batch"],
               [[r["kind"], r["batches_per_s"], r["MBps"], r["batch_MB"]]
                for r in report["sample"]]),

@@ -1,18 +1,19 @@
 """`python -m replay_server.bench_cpu [--seconds 6] [--rounds 3] [--out docs/bench/replay_server_cpu.json]`
 
 What a MB of a `--no-fsync` pixel insert, and of sampling pixel batches, costs in CPU beside
-plain grpcio streaming 1 MiB messages the same way: for each, the machine's busy cores
-(/proc/stat, over a window inside the timed run), the MB/s, and so the CPU milliseconds one MB
-costs over every process (client and server), plus the replay server process's own share. On a
-machine whose cores the clients share with the server (the 2-core machines here) MB/s can reach
-at most cores / CPU-per-MB, which says how far each ratio to raw gRPC (`bench`'s headlines) can
-go without costing less CPU. Same settings as the headlines: FIFO servers filled to capacity, 2
-writer processes x 8 episodes per call, one prefetching client sampling 16 x 64 batches; raw:
-one stream of 1 MiB messages. Busy cores are machine-wide, so run it on a quiet machine; the
-report records the load average before it.
+plain grpcio streaming 1 MiB messages the same way. For each, over a window inside the timed
+run: the cores kept busy by the bench's own processes (itself, its servers, its writers; from
+/proc/PID/stat), of them the replay server's, and the machine's (/proc/stat, a check on other
+load); the MB/s over the same window; so the CPU milliseconds one MB costs, client and server
+together. On a machine whose cores the clients share with the server (the 2-core machines
+here) MB/s can reach at most cores / CPU-per-MB even if every core were kept busy: an upper
+bound on each ratio to raw gRPC (`bench`'s headlines) short of costing less CPU. Same settings
+as the headlines: FIFO servers filled to capacity, 2 writer processes x 8 episodes per call,
+one prefetching client sampling 16 x 64 batches; raw: one stream of 1 MiB messages.
 """
 
 import argparse
+import collections
 import contextlib
 import os
 import statistics
@@ -31,31 +32,56 @@ _TICK = os.sysconf("SC_CLK_TCK")
 
 
 def machine_busy_seconds() -> float:
-    """CPU seconds all cores have spent not idle since boot."""
+    """CPU seconds all cores have spent not idle since boot (any process's)."""
     user, nice, system, idle, iowait, irq, softirq, steal = map(
         int, Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9])
     return (user + nice + system + irq + softirq + steal) / _TICK
 
 
+def _stat(pid: int) -> list[str]:
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+
+
 def process_seconds(pid: int) -> float:
     """User + system CPU seconds of process `pid` (all its threads)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    fields = _stat(pid)
     return (int(fields[11]) + int(fields[12])) / _TICK
 
 
+def tree_seconds(root: int) -> float:
+    """CPU seconds of `root` and every living process descended from it: the bench itself,
+    its servers and its writer processes, not whatever else runs on the machine."""
+    children, seconds = collections.defaultdict(list), {}
+    for entry in filter(str.isdigit, os.listdir("/proc")):
+        with contextlib.suppress(OSError):  # gone while listed
+            fields = _stat(int(entry))
+            children[int(fields[1])].append(int(entry))
+            seconds[int(entry)] = (int(fields[11]) + int(fields[12])) / _TICK
+    total, todo = 0.0, [root]
+    while todo:
+        pid = todo.pop()
+        total += seconds.get(pid, 0.0)
+        todo += children.get(pid, [])
+    return total
+
+
 class Window:
-    """Busy cores of the machine (and of one process, if given) from `start` to `stop`."""
+    """From `start` to `stop`: the cores this bench's processes kept busy, of them the server
+    process's (`pid`, if given), and the whole machine's (a check on other load)."""
 
     def __init__(self, pid: int | None = None):
         self.pid = pid
 
     def start(self) -> None:
-        self._t, self._busy = time.monotonic(), machine_busy_seconds()
+        self._t, self._machine = time.monotonic(), machine_busy_seconds()
+        self._tree = tree_seconds(os.getpid())
         self._proc = process_seconds(self.pid) if self.pid else 0.0
 
     def stop(self) -> dict:
         elapsed = time.monotonic() - self._t
-        out = {"window_s": elapsed, "busy_cores": (machine_busy_seconds() - self._busy) / elapsed}
+        out = {"window_s": elapsed,
+               "busy_cores": (tree_seconds(os.getpid()) - self._tree) / elapsed,
+               "machine_cores": (machine_busy_seconds() - self._machine) / elapsed}
         if self.pid:
             out["server_cores"] = (process_seconds(self.pid) - self._proc) / elapsed
         return out
@@ -104,9 +130,8 @@ def measure_insert(seconds: float) -> dict:
 def measure_sampling(seconds: float) -> dict:
     with full_server() as server:
         window = Window(server.proc.pid)
-        window.start()
-        MBps = measure_sample(server.address, seconds)["MBps"]
-        return with_cpu(MBps, window.stop())
+        MBps = measure_sample(server.address, seconds, window)["MBps"]
+        return with_cpu(MBps, window.result)
 
 
 # figure: (its limit, measure)
@@ -143,14 +168,15 @@ def run(seconds: float, rounds: int) -> dict:
 
 
 def render(report: dict) -> str:
-    rows = [[case, i + 1, r["MBps"], f"{r['busy_cores']:.2f}", f"{r['cpu_ms_per_MB']:.2f}",
+    rows = [[case, i + 1, r["MBps"], f"{r['busy_cores']:.2f}", f"{r['machine_cores']:.2f}",
+             f"{r['cpu_ms_per_MB']:.2f}",
              f"{r['server_cpu_ms_per_MB']:.2f}" if "server_cpu_ms_per_MB" in r else "-"]
             for case, rs in report["cases"].items() for i, r in enumerate(rs)]
     lines = [f"at {report['cores']} cores, {figure}'s median CPU per MB allows at most "
              f"{c['MBps']:.0f} MB/s: {c['over_limit']:.2f} of {PAIRS[figure][0]}'s median MB/s"
              for figure, c in report["ceilings"].items()]
-    return table("CPU per MB (machine-wide busy cores / MB/s)", ["case", "round", "MB/s",
-                 "busy cores", "CPU ms/MB", "server CPU ms/MB"], rows) + "\n\n" + "\n".join(lines)
+    return table("CPU per MB (the bench's busy cores / MB/s)", ["case", "round", "MB/s",
+                 "busy cores", "machine's", "CPU ms/MB", "server CPU ms/MB"], rows) + "\n\n" + "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> None:

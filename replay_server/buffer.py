@@ -46,9 +46,10 @@ from replay_server.index import Entry, Index
 from replay_server.rate_limiter import RateLimiter
 from replay_server.sampling import Catalog, start_positions
 from replay_server.staging import InsertStream, StagedEpisode
-from replay_server.storage import (DataDir, EpisodeLayout, FileSyncer, Journal, JournalBroken,
-                                   episode_file_ok, episode_layout, fsync_dir, read_rows, remove_quietly,
+from replay_server.storage import (DataDir, EpisodeLayout, Journal, JournalBroken, episode_file_ok,
+                                   episode_layout, fsync_dir, read_rows, remove_quietly,
                                    signature_from_json, signature_json, write_json_atomic)
+from replay_server.syncer import FileSyncer
 from replay_server.tensors import Signature
 
 log = logging.getLogger("replay_server")
@@ -84,7 +85,8 @@ def check_stored_config(config: TableConfig, root: Path, name: str = "") -> None
 
 class ReplayBuffer:
     def __init__(self, config: TableConfig, data_dir: str | Path, name: str = "",
-                 files: FileBudget | None = None, cache: Budget | None = None):
+                 files: FileBudget | None = None, cache: Budget | None = None,
+                 syncer: FileSyncer | None = None):
         self.config = config
         self.name = name
         self.files = files or FileBudget()  # both budgets are shared by a server's tables
@@ -93,7 +95,9 @@ class ReplayBuffer:
         # them without opening a file, which for small episodes is most of a batch's cost.
         self.cached: dict[int, tuple[dict[str, np.ndarray], int]] = {}
         self.dir = DataDir(data_dir)
-        self.syncer = FileSyncer() if config.fsync else None  # staged files' fdatasync
+        # Staged files' fdatasync; like the budgets, shared by a server's tables (this
+        # table's own, and closed with it, when none is given).
+        self.syncer, self._own_syncer = syncer or FileSyncer(), syncer is None
         self._check_persistent_config()
         self.lock = threading.Lock()
         self.commit_lock = threading.Lock()
@@ -108,6 +112,7 @@ class ReplayBuffer:
         # insert_id -> (received, admitted, first id or -1 when journaled without it)
         self.inserts: OrderedDict[str, tuple[int, int, int]] = OrderedDict()
         self.closing = False
+        self.closed = False  # by close(): commits are refused
         self.failed: str | None = None  # why writing stopped, once it has
         self.on_change: list[Callable[[], None]] = []  # after commits (wakes waiting samplers)
         self.on_failed: list[Callable[[str], None]] = []
@@ -246,6 +251,8 @@ class ReplayBuffer:
             return Committed(0, 0, False, range(0))
         with self.commit_lock:
             self._check_not_failed()  # a stream under way when shutdown began still commits
+            if self.closed:
+                raise Unavailable("commit: the table is closed")
             if stream.insert_id and (first := self.duplicate_of(stream.insert_id)):
                 return first
             if self.signature is not None and stream.signature != self.signature:
@@ -673,12 +680,14 @@ class ReplayBuffer:
     def close(self) -> None:
         """Stops sampling and inserts and writes a final snapshot (raises if it cannot)."""
         self.begin_closing()
+        with self.commit_lock:  # a commit under way ends first; later ones are refused
+            self.closed = True
         try:
             self.checkpoint()
         finally:
             self.journal.close()
-            if self.syncer is not None:
-                self.syncer.shutdown()
+            if self._own_syncer:
+                self.syncer.close()
             with self.lock:
                 self.cache.give_back(sum(nbytes for _, nbytes in self.cached.values()))
                 self.cached.clear()

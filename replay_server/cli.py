@@ -21,6 +21,7 @@ from replay_server.config import (MAX_TABLES, load_tables_file, parse_table_flag
 from replay_server.errors import ReplayError
 from replay_server.sampling import SAMPLINGS
 from replay_server.service import ReplayServer, ServerOptions, close_tables
+from replay_server.syncer import FileSyncer
 from replay_server.tensors import parse_field_spec
 
 log = logging.getLogger("replay_server")
@@ -134,7 +135,7 @@ def main(argv: list[str] | None = None) -> None:
                         ("--status-interval", args.status_interval > 0)):
         if not value:
             parser.error(f"{flag}: invalid value")
-    tables = {}
+    tables, syncer = {}, FileSyncer()  # one for all tables, as the budgets
     try:
         token = _auth_token(args)
         tls = [path.read_bytes() for path in (args.tls_cert, args.tls_key)] if args.tls_cert else [None, None]
@@ -145,7 +146,8 @@ def main(argv: list[str] | None = None) -> None:
         for name, config in configs.items():  # every table's, before opening any
             check_stored_config(config, table_dir(args.data_dir, name), name)
         for name, config in configs.items():
-            tables[name] = ReplayBuffer(config, table_dir(args.data_dir, name), name, files, cache)
+            tables[name] = ReplayBuffer(config, table_dir(args.data_dir, name), name, files, cache,
+                                        syncer)
         server = ReplayServer(tables, ServerOptions(
             host=args.host, port=args.port, max_message_bytes=int(args.max_message_mb * 2**20),
             workers=args.workers, max_concurrent_rpcs=args.max_concurrent_rpcs,
@@ -153,6 +155,7 @@ def main(argv: list[str] | None = None) -> None:
             tls_cert=tls[0], tls_key=tls[1], seed=args.seed))
     except (ValueError, OSError) as e:
         _close_quietly(tables)
+        syncer.close()
         parser.error(_flag(str(e)))
     if args.stop_with_parent:
         threading.Thread(target=_watch_parent, args=(os.getppid(), stop), daemon=True).start()
@@ -171,6 +174,8 @@ def main(argv: list[str] | None = None) -> None:
         log.error("the final snapshot failed (%s); the journal holds every acknowledged "
                   "episode and the next start replays it", e)
         sys.exit(1)
+    finally:
+        syncer.close()
     log.info("stopped cleanly")
 
 

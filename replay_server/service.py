@@ -87,11 +87,13 @@ class ReplayServicer:
         """Requests arrive as raw bytes (see wire.py) and are decoded into zero-copy views;
         the first names the table."""
         stream, staging = None, None
+        opened: list[InsertStream] = []  # the stream once the first request opens it
         in_flight = not self.draining
         try:
             number = 0
             async for data in request_iterator:
-                staging = self._insert_pool.submit(self._stage, stream, data, number, in_flight)
+                staging = self._insert_pool.submit(self._stage, stream, data, number, in_flight,
+                                                   opened.append)
                 stream, number = await asyncio.wrap_future(staging)
                 staging = None
             committed = await self._insert_work(stream.commit) if stream else None
@@ -102,7 +104,7 @@ class ReplayServicer:
         except asyncio.CancelledError:  # the client went away; a commit under way completes
             if staging is not None:  # it may open the stream: discard what it returns
                 staging.add_done_callback(_discard_staged)
-            if stream is not None:
+            if stream := stream or next(iter(opened), None):  # also mid-way through its request
                 self._insert_pool.submit(stream.discard)
             raise
         if committed is None:
@@ -111,11 +113,11 @@ class ReplayServicer:
             episodes_received=committed.received, episodes_admitted=committed.admitted,
             duplicate=committed.duplicate, episode_ids=committed.ids)
 
-    def _stage(self, stream: InsertStream | None, data: bytes, number: int,
-               in_flight: bool) -> tuple[InsertStream, int]:
+    def _stage(self, stream: InsertStream | None, data: bytes, number: int, in_flight: bool,
+               opened: Callable[[InsertStream], None]) -> tuple[InsertStream, int]:
         """Validates and stages one request's episodes (the first request opens the stream on
-        its table; `in_flight`: even while the server drains); returns the stream and the next
-        episode number."""
+        its table, `in_flight`: even while the server drains, and tells `opened`); returns the
+        stream and the next episode number."""
         episodes, insert_id, table = wire.decode_insert_request(data)
         if stream is not None:
             if table and table != stream.buffer.name:
@@ -123,6 +125,7 @@ class ReplayServicer:
                                       f"{stream.buffer.name!r}")
             return stream, self._stage_into(stream, episodes, insert_id, number)
         stream = self._table(table).insert_stream(started_before_closing=in_flight)
+        opened(stream)
         try:
             return stream, self._stage_into(stream, episodes, insert_id, number)
         except BaseException:  # the caller never sees this stream

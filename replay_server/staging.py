@@ -52,6 +52,9 @@ class InsertStream:
         self.duplicate_of: "Committed | None" = None  # latched on the stream's first check
         self.staged_bytes = 0
         self.closed = False  # discarded: a late `add` (a cancelled call's) stages nothing
+        # Set by `discard` before it waits for the lock, which an `add` loop over a long
+        # request would otherwise keep taking: its next add stops at once.
+        self.abandoned = False
         self._lock = threading.Lock()
 
     def set_insert_id(self, insert_id: str) -> None:
@@ -90,14 +93,18 @@ class InsertStream:
                       embedding=embedder(fields[config.coverage_field]) if embedder else None)
         path = self.buffer.dir.incoming / f"{uuid.uuid4().hex}.tmp"
         with self._lock:
-            if self.closed:
+            if self.closed or self.abandoned:
                 raise Unavailable("insert stream: already ended (cancelled or failed)")
             self.buffer.reserve_staging(layout.size, signature, where)
+            sync = functools.partial(self.buffer.syncer.sync_and_close,
+                                     discarded=lambda: self.closed) if config.fsync else None
             try:
-                synced = write_episode(path, fields, signature, layout, self.buffer.syncer)
-            except OSError as e:
+                synced = write_episode(path, fields, signature, layout, sync)
+            except BaseException as e:
                 self.buffer.release_staging(layout.size)
-                raise disk_error(f"{where}: staging", e) from e
+                if isinstance(e, OSError):
+                    raise disk_error(f"{where}: staging", e) from e
+                raise
             self.signature = signature
             arrays = {name: np.array(a) for name, a in fields.items()} \
                 if self.buffer.cache.try_take(layout.size) else None
@@ -139,6 +146,7 @@ class InsertStream:
                 raise disk_error(f"{item.where}: staging", e) from e
 
     def discard(self) -> None:
+        self.abandoned = True
         with self._lock:
             self._discard_locked()
 

@@ -21,8 +21,8 @@ import json
 import logging
 import os
 import struct
-import threading
 import zlib
+from collections.abc import Callable
 from concurrent import futures
 from pathlib import Path
 
@@ -36,7 +36,6 @@ ALIGN = 64
 FRAME = struct.Struct("<II")  # payload length, crc32 of the payload
 log = logging.getLogger("replay_server")
 _IOV_MAX = os.sysconf("SC_IOV_MAX")  # buffers one writev takes
-MAX_PENDING_SYNCS = 64  # staged files open until their fdatasync (FileSyncer)
 
 
 def _align(n: int, to: int = ALIGN) -> int:
@@ -67,11 +66,12 @@ class EpisodeLayout:
 
 
 def write_episode(path: Path, fields: dict[str, np.ndarray], signature: Signature,
-                  layout: EpisodeLayout, syncer: "FileSyncer | None") -> futures.Future | None:
-    """One writev of header, fields and trailer. With a `syncer` the file is handed to it to
-    be fdatasync'd and closed (the returned future says how that went), else it is closed at
-    once. On an error here the partial file is removed (best effort: an unreferenced file is
-    deleted on the next start)."""
+                  layout: EpisodeLayout, sync: Callable[[int], futures.Future] | None
+                  ) -> futures.Future | None:
+    """One writev of header, fields and trailer. With `sync` (FileSyncer.sync_and_close) the
+    open file is handed to it and its future returned, else the file is closed here. On an
+    error here the file is removed (best effort: an unreferenced file is deleted on the next
+    start)."""
     head = EPISODE_MAGIC + struct.pack("<I", len(layout.header)) + layout.header
     parts, pos = [head], len(head)
     for name, spec in signature.items():
@@ -81,56 +81,19 @@ def write_episode(path: Path, fields: dict[str, np.ndarray], signature: Signatur
     parts += [bytes(layout.trailer_offset - pos), EPISODE_TRAILER]
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     try:
-        _write_all(fd, parts, layout.size)
-    except OSError:
-        with contextlib.suppress(OSError):
-            os.close(fd)
-        remove_quietly(path)
-        raise
-    if syncer is not None:
-        return syncer.sync_and_close(fd)
-    try:
-        os.close(fd)
-    except OSError:
-        remove_quietly(path)
-        raise
-    return None
-
-
-class FileSyncer:
-    """fdatasyncs and closes written files on its own threads, so that a stream's next
-    episode is received and written while the disk flushes the last one; at most
-    `max_pending` files wait (a caller blocks for a slot), which bounds the open fds."""
-
-    def __init__(self, threads: int = 2, max_pending: int = MAX_PENDING_SYNCS):
-        self._pool = futures.ThreadPoolExecutor(threads, thread_name_prefix="fsync")
-        self._slots = threading.BoundedSemaphore(max_pending)
-
-    def sync_and_close(self, fd: int) -> futures.Future:
-        self._slots.acquire()
         try:
-            return self._pool.submit(self._sync, fd)
-        except RuntimeError:  # shut down (its table closed under a late stream): sync here
-            done = futures.Future()
-            try:
-                self._sync(fd)
-                done.set_result(None)
-            except OSError as e:
-                done.set_exception(e)
-            return done
-
-    def _sync(self, fd: int) -> None:
-        try:
-            try:
-                os.fdatasync(fd)
-            finally:
+            _write_all(fd, parts, layout.size)
+        except BaseException:
+            with contextlib.suppress(OSError):
                 os.close(fd)
-        finally:
-            self._slots.release()
-
-    def shutdown(self) -> None:
-        """Waits for the pending syncs."""
-        self._pool.shutdown(wait=True)
+            raise
+        if sync is not None:
+            return sync(fd)  # it closes fd, also when it raises
+        os.close(fd)
+        return None
+    except BaseException:
+        remove_quietly(path)
+        raise
 
 
 def _write_all(fd: int, parts: list, size: int) -> None:

@@ -17,7 +17,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from replay_server.process import wait_listening
-from replay_server.storage import MAX_PENDING_SYNCS
+from replay_server.syncer import MAX_PENDING_SYNCS
 from tests.conftest import ServerProcess, make_episode
 from tests.faults import start_faulty_server  # noqa: F401 (a fixture)
 from tests.test_hostile import open_files

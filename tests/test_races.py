@@ -5,7 +5,12 @@ import time
 
 import grpc
 import numpy as np
+import pytest
 
+from replay_server.buffer import ReplayBuffer
+from replay_server.config import TableConfig
+from replay_server.errors import Unavailable
+from replay_server.storage import Journal
 from tests.conftest import make_episode
 from tests.faults import start_faulty_server  # noqa: F401 (a fixture)
 
@@ -67,3 +72,37 @@ def test_a_failed_journal_close_at_checkpoint_is_survivable(start_faulty_server)
     restarted = start_faulty_server(data_dir=server.data_dir, capacity=1000)
     with restarted.client() as client:
         assert client.info(group_by="uid")["episodes_by_group"] == {"a": 1, "b": 1}
+
+
+def test_a_cancelled_streams_pending_syncs_do_not_hold_up_the_next_insert(start_faulty_server):
+    """A stream cancelled with 64 files waiting for a slow disk: they are closed unsynced (the
+    stream is discarded), so the next stream's commit waits for its own file, not for theirs."""
+    server = start_faulty_server(capacity=10_000)
+    server.faults.set({"op": "fdatasync", "path": "incoming/", "delay": 0.3, "times": -1})
+    with server.client(retries=0) as client:
+        try:
+            client.insert([make_episode(10, np.random.default_rng(i)) for i in range(100)],
+                          timeout=1.0)
+        except grpc.RpcError as error:
+            assert error.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+        start = time.monotonic()
+        client.insert([make_episode(10)])
+        # 64 waiting syncs of 0.3 s on 2 threads would take 9.6 s
+        assert time.monotonic() - start < 3.0
+        assert client.info()["num_episodes"] == 1
+    assert server.stop() == 0
+
+
+def test_a_table_closed_under_a_late_stream_refuses_its_commit(tmp_path):
+    """The server closes tables only after draining; a stream that still commits after that
+    (a buffer used directly) is refused, and neither journal nor incoming/ keep anything."""
+    buffer = ReplayBuffer(TableConfig(capacity_steps=1000), tmp_path)
+    stream = buffer.insert_stream()
+    stream.add(make_episode(10), {}, 0.0, "episodes[0]")
+    buffer.close()
+    with pytest.raises(Unavailable, match="the table is closed"):
+        stream.commit()
+    assert list((tmp_path / "incoming").iterdir()) == []
+    assert buffer.info()["num_episodes"] == 0
+    assert not any(record.get("entries") for journal in tmp_path.glob("journal-*.log")
+                   for record in Journal.read(journal)[0])

@@ -3,6 +3,8 @@ before the figure in every round and reports the median of the per-round ratios 
 medians or means), checked on measurements that return set values."""
 
 import os
+import subprocess
+import sys
 import time
 
 import pytest
@@ -35,18 +37,32 @@ def test_interleave_defaults_to_the_bench_rounds():
     assert len(bench.interleave(lambda: 2.0, lambda: 1.0)["rounds"]) == bench.ROUNDS == 3
 
 
-def test_cpu_windows_count_the_cores_a_busy_loop_keeps_busy():
+def test_cpu_windows_count_the_cpu_this_process_spends():
     window = bench_cpu.Window(os.getpid())
     window.start()
-    end = time.process_time() + 0.3
-    while time.process_time() < end:
+    spent = time.process_time()
+    while time.process_time() < spent + 0.3:
         pass
+    spent = time.process_time() - spent
     result = window.stop()
-    # one thread spun the whole window; other processes may add to the machine's count
-    assert result["server_cores"] == pytest.approx(1.0, abs=0.25)
-    assert result["busy_cores"] >= result["server_cores"] - 0.1
+    ticks = 2 / os.sysconf("SC_CLK_TCK")  # /proc counts whole clock ticks
+    assert result["server_cores"] * result["window_s"] == pytest.approx(spent, abs=ticks + 0.02)
+    assert result["busy_cores"] >= result["server_cores"] - ticks / result["window_s"]
     cpu = bench_cpu.with_cpu(500.0, {**result, "busy_cores": 1.5, "server_cores": 0.5})
     assert cpu["cpu_ms_per_MB"] == pytest.approx(3.0) and cpu["server_cpu_ms_per_MB"] == 1.0
+
+
+def test_the_process_tree_counts_a_childs_cpu():
+    child = subprocess.Popen([sys.executable, "-c", "import time\nend = time.process_time() + 0.5\n"
+                              "while time.process_time() < end: pass\ntime.sleep(30)"])
+    try:
+        deadline = time.monotonic() + 20
+        while bench_cpu.process_seconds(child.pid) < 0.45 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert bench_cpu.tree_seconds(os.getpid()) >= bench_cpu.process_seconds(child.pid) >= 0.45
+    finally:
+        child.kill()
+        child.wait()
 
 
 def test_bench_cpu_refuses_too_short_a_window(capsys):

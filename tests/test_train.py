@@ -256,7 +256,7 @@ def test_bad_config_and_unreachable_replay_server_are_one_clear_message(tmp_path
     for args, message in [
         (["--set", "run.actors=0"], "run.actors: invalid value 0"),
         (["--replay-address", "127.0.0.1:9", "--replay-wait", "1"],
-         "replay server at 127.0.0.1:9 unreachable"),
+         "replay server at 127.0.0.1:9 unreachable (waited 1 s, --replay-wait)"),
     ]:
         result = subprocess.run([sys.executable, "-m", "cdreamer", "train", "--run-dir",
                                  str(tmp_path / "run"), *args], capture_output=True, text=True,
@@ -279,7 +279,9 @@ def test_bad_config_and_unreachable_replay_server_are_one_clear_message(tmp_path
          "model.grid_values: 16, but the tasks' symbolic observations take 128 values"),
         (["--log-level", "loud"], "--log-level"),
         (["--replay-address", "127.0.0.1:9", "--replay-wait", "0"],
-         "argument --replay-wait: expected seconds > 0, got '0'"),
+         "argument --replay-wait: expected finite seconds > 0, got '0'"),
+        (["--replay-address", "127.0.0.1:9", "--replay-wait", "inf"],
+         "argument --replay-wait: expected finite seconds > 0, got 'inf'"),
     ]:
         with pytest.raises(SystemExit) as exited:
             cli.main(["train", "--run-dir", str(tmp_path / "run"), *args])
