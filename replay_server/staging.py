@@ -96,6 +96,8 @@ class InsertStream:
             if self.closed or self.abandoned:
                 raise Unavailable("insert stream: already ended (cancelled or failed)")
             self.buffer.reserve_staging(layout.size, signature, where)
+            # `closed`, not `abandoned`: a discard that comes while a commit is under way
+            # waits for it, and that commit's files must still be synced.
             sync = functools.partial(self.buffer.syncer.sync_and_close,
                                      discarded=lambda: self.closed) if config.fsync else None
             try:
