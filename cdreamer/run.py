@@ -54,6 +54,7 @@ from replay_server.sampling import SAMPLINGS
 log = logging.getLogger("cdreamer")
 POLL_S = 0.1  # the loop's longest wait for a worker, the evaluator or the learner
 LEARNER_POLL_S = 0.5
+REPLAY_WAIT_S = 15.0  # how long an external replay server may take to answer (--replay-wait)
 MAX_TRACEBACK = 256 * 1024  # characters of a failed learner's error kept in logs/learner.log
 
 
@@ -123,7 +124,7 @@ class Run:
 
     @classmethod
     def create(cls, config: Config, run_dir: str | Path, replay_address: str | None = None,
-               token: str | None = None, replay_wait: float = 15.0) -> "Run":
+               token: str | None = None, replay_wait: float = REPLAY_WAIT_S) -> "Run":
         run_dir = Path(run_dir)
         if (run_dir / "metrics.jsonl").exists():
             raise ValueError(f"--run-dir: {run_dir} already holds a run; continue it with "
@@ -227,7 +228,7 @@ class Run:
                 raise RunError(f"{e} (log: {self.dir / 'logs' / 'replay_server.log'})") from None
             if cluster:  # reachable from the other nodes
                 address = f"{ray.util.get_node_ip_address()}:{address.rsplit(':', 1)[1]}"
-        self.replay = _probe(address, self.settings["token"], self.settings.get("replay_wait", 15.0))
+        self.replay = _probe(address, self.settings["token"], self.settings.get("replay_wait", REPLAY_WAIT_S))
         return address
 
     def _env_steps(self) -> int:
@@ -565,7 +566,7 @@ def bundle_strategy(index: int) -> PlacementGroupSchedulingStrategy | None:
         group, placement_group_bundle_index=index)
 
 
-def _probe(address: str, token: str | None, wait: float = 15.0) -> ReplayClient:
+def _probe(address: str, token: str | None, wait: float = REPLAY_WAIT_S) -> ReplayClient:
     client = ReplayClient(address, token=token)
     try:
         client.wait_ready(wait)

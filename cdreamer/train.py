@@ -20,7 +20,7 @@ from pathlib import Path
 import grpc
 import ray
 
-from cdreamer.run import Run, RunError, cause
+from cdreamer.run import REPLAY_WAIT_S, Run, RunError, cause
 from learner.config import load
 
 
@@ -31,7 +31,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-cpus", type=int, help="CPUs of a locally started Ray (default: all)")
     p.add_argument("--no-progress", dest="progress", action="store_false",
                    help="no progress bar (logs only)")
-    p.add_argument("--replay-wait", type=_seconds, default=15.0, metavar="SECONDS",
+    p.add_argument("--replay-wait", type=_seconds, default=REPLAY_WAIT_S, metavar="SECONDS",
                    help="how long to wait for the --replay-address server to answer before "
                    "failing (default: 15)")
     p.add_argument("--log-level", default="WARNING", type=str.upper,

@@ -195,8 +195,7 @@ def full_server(kind: str, fsync: bool, bar: tqdm):
 
 
 def measure_sample(address: str, duration: float, window=None) -> dict:
-    """`window` (bench_cpu.Window): started and stopped around the timed batches, its
-    figures left in `window.result`."""
+    """`window` (bench_cpu.Window): started and stopped around the timed batches."""
     os.sync()  # else the kernel's write-back of the no-fsync inserts competes for the 2 cores
     with ReplayClient(address, max_message_bytes=MESSAGE_LIMIT) as client:
         stored = client.info()["num_episodes"]
@@ -210,7 +209,7 @@ def measure_sample(address: str, duration: float, window=None) -> dict:
                 count += 1
             elapsed = time.monotonic() - start
             if window is not None:
-                window.result = window.stop()
+                window.stop()
     return {"batches_per_s": count / elapsed, "MBps": count * batch_bytes / elapsed / MB,
             "batch_MB": batch_bytes / MB, "episodes_stored": stored}
 

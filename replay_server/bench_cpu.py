@@ -66,8 +66,9 @@ def tree_seconds(root: int) -> float:
 
 
 class Window:
-    """From `start` to `stop`: the cores this bench's processes kept busy, of them the server
-    process's (`pid`, if given), and the whole machine's (a check on other load)."""
+    """From `start` to `stop` (which also keeps them as `result`): the cores this bench's
+    processes kept busy, of them the server process's (`pid`, if given), and the whole
+    machine's (a check on other load)."""
 
     def __init__(self, pid: int | None = None):
         self.pid = pid
@@ -84,6 +85,7 @@ class Window:
                "machine_cores": (machine_busy_seconds() - self._machine) / elapsed}
         if self.pid:
             out["server_cores"] = (process_seconds(self.pid) - self._proc) / elapsed
+        self.result = out
         return out
 
 
