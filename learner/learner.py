@@ -119,11 +119,15 @@ class Learner:
                 with self._batches(timeout_seconds=QUEUE_WAIT_S if impala else 0.0) as batches:
                     while more():
                         t0 = time.monotonic()
-                        env_steps = self._env_step_count() if impala else \
-                            self._wait_for_ratio(steps_per_batch, should_stop)
-                        if env_steps is None:
-                            break
-                        batch = self._to_device(next(batches))
+                        if impala:  # counted once the batch is here: its unrolls were received
+                            batch = next(batches)
+                            env_steps = self._env_step_count()
+                        else:
+                            env_steps = self._wait_for_ratio(steps_per_batch, should_stop)
+                            if env_steps is None:
+                                break
+                            batch = next(batches)
+                        batch = self._to_device(batch)
                         self._waited += time.monotonic() - t0
                         self._update(batch, env_steps)
             except grpc.RpcError as e:
