@@ -180,7 +180,7 @@ class Run:
         self.learner = RemoteLearner.options(
             num_cpus=run.learner_cpus, num_gpus=run.learner_gpus, scheduling_strategy=here).remote(
                 config, str(self.dir), address, token=token, connect_timeout=600.0,
-                threads=max(1, int(run.learner_cpus)))
+                threads=run.learner_threads or max(1, int(run.learner_cpus)))
         self.evaluator = RemoteEvaluator.options(num_cpus=0).remote(
             list(self.schedule.tasks), config, run.obs_mode, run.time_limit, self.action_dim,
             cfg.eval.episodes, cfg.seed, tempdir=f"{self.tempdir_prefix}-eval")

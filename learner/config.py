@@ -158,6 +158,8 @@ def from_snapshot(snapshot: Mapping, overrides: Iterable[str] = (), path: Path =
         raise ValueError(f"expected a mapping of settings, got {type(snapshot).__name__}")
     if isinstance(snapshot.get("compile"), bool):  # before it named a backend (issue 18)
         snapshot = {**snapshot, "compile": "inductor" if snapshot["compile"] else "none"}
+    if isinstance(snapshot.get("run"), Mapping) and "learner_threads" not in snapshot["run"]:
+        snapshot = {**snapshot, "run": {**snapshot["run"], "learner_threads": 0}}  # issue 18: 0 is the old behaviour
     data = yaml.safe_load(path.read_text())["defaults"]
     missing = sorted(_keys(data) - _keys(snapshot))
     if missing:
@@ -189,7 +191,7 @@ NON_NEGATIVE = (
     *(f"world_model.{k}" for k in ("kl_scale", "kl_free", "kl_dyn", "kl_rep", "reward_scale",
                                     "cont_scale")),
     "behavior.entropy", "behavior.slowreg", "plan2explore.intrinsic", "plan2explore.extrinsic",
-    "l2.lam", "replay.prefill", "run.actor_cpus", "run.learner_gpus",
+    "l2.lam", "replay.prefill", "run.actor_cpus", "run.learner_gpus", "run.learner_threads",
     *(f"impala.{k}" for k in ("entropy", "baseline_cost", "policy_cloning", "value_cloning")),
 )
 # What the error adds where "invalid value" alone would not say why.
