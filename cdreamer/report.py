@@ -31,7 +31,7 @@ SUMMARY_METRICS = ["average_performance", "forgetting", "forward_transfer_paper"
 PER_TASK_METRICS = {"own_phase_best": "best in own phase", "final": "final",
                     "forgetting": "forgetting"}
 COMPARED_METRICS = ("average_performance", "forgetting")
-SPEED_ONLY = ("compile",)  # settings that change how fast a run goes, not what it computes
+SPEED_ONLY = ("compile", "run.learner_threads")  # settings that change how fast a run goes, not what it computes
 
 
 class UnknownMethod(ValueError):

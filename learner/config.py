@@ -191,11 +191,13 @@ NON_NEGATIVE = (
     *(f"world_model.{k}" for k in ("kl_scale", "kl_free", "kl_dyn", "kl_rep", "reward_scale",
                                     "cont_scale")),
     "behavior.entropy", "behavior.slowreg", "plan2explore.intrinsic", "plan2explore.extrinsic",
-    "l2.lam", "replay.prefill", "run.actor_cpus", "run.learner_gpus", "run.learner_threads",
+    "l2.lam", "replay.prefill", "run.actor_cpus", "run.learner_gpus",
     *(f"impala.{k}" for k in ("entropy", "baseline_cost", "policy_cloning", "value_cloning")),
 )
+MAX_LEARNER_THREADS = 256  # torch starts that many OpenMP threads at its first parallel op
 # What the error adds where "invalid value" alone would not say why.
 WHY = {
+    "run.learner_threads": f" (0 to {MAX_LEARNER_THREADS}; 0: as many as run.learner_cpus)",
     "behavior.horizon": " (at least 1; 2 with behavior.returns=arrival, which pairs R_t+1 "
                         "with v_t, so 1 would leave the actor no target)",
     "plan2explore.separate_policies": " (needs plan2explore.enabled=true)",
@@ -253,6 +255,7 @@ def validate(config: Config) -> Config:
         ("impala.replay_fraction", 0 <= config.impala.replay_fraction < 1),
         ("impala.discount", 0 < config.impala.discount <= 1),
         ("impala.rms_alpha", 0 < config.impala.rms_alpha < 1),
+        ("run.learner_threads", 0 <= config.run.learner_threads <= MAX_LEARNER_THREADS),
         *((key, _get(config, key) in choices) for key, choices in CHOICES.items()),
         *((key, _finite(_get(config, key)) and _get(config, key) > 0) for key in POSITIVE),
         *((key, _finite(_get(config, key)) and _get(config, key) >= 0) for key in NON_NEGATIVE),

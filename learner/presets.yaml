@@ -109,7 +109,7 @@ defaults:
     max_lead: 1000         # env steps the actors may run ahead of the learner's train ratio (>= batch_size x batch_length / train_ratio, checked)
     actor_cpus: 0.5        # Ray resources of each worker ...
     learner_cpus: 1.0      # ... and of the learner (its torch threads)
-    learner_threads: 0     # the learner's torch threads; 0: learner_cpus (lockstep may take every core: the workers wait while it trains)
+    learner_threads: 0     # the learner's torch threads (<= 256); 0: learner_cpus rounded down, at least 1 (lockstep may take every core: the workers wait while it trains)
     learner_gpus: 0.0
   replay:
     capacity_steps: 2000000

@@ -73,12 +73,16 @@ def test_a_snapshot_from_an_older_version_is_refused_naming_what_it_lacks():
 
 
 def test_learner_threads_is_a_count_and_a_snapshot_without_it_keeps_the_old_threads():
-    from learner.config import from_snapshot
+    from cdreamer.report import SPEED_ONLY
+    from learner.config import config_changes, from_snapshot
     assert load(["minigrid3-cpu"], ["run.learner_threads=2"]).run.learner_threads == 2
     for bad, message in (("-1", "run.learner_threads: invalid value -1"),
+                         ("2147483648", r"invalid value 2147483648 \(0 to 256"),
                          ("1.5", "run.learner_threads: expected int, got 1.5")):
         with pytest.raises(ValueError, match=message):
             load(["minigrid3-cpu"], [f"run.learner_threads={bad}"])
     old = load(["minigrid3-cpu"]).to_dict()
+    two = load(["minigrid3-cpu"], ["run.learner_threads=2"]).to_dict()
+    assert config_changes(old, two, ignore=SPEED_ONLY) == []  # one method in a report
     del old["run"]["learner_threads"]  # saved before issue 18 added it
     assert from_snapshot(old).run.learner_threads == 0
