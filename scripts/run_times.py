@@ -4,8 +4,9 @@
 One markdown row per run: its method and seed, how often it was resumed, its wall minutes (what
 was timed: `span`; a resumed run's downtime included), env steps, learner updates and their
 rate over the train records, and the final evaluation's mean success over the tasks;
-`--curve` adds the mean success over the tasks at every evaluation. A run dir's metrics.jsonl
-or an archived metrics.jsonl.gz.
+`--curve` adds the mean success over the tasks at every evaluation; `--entropy-below H` the first
+logged update whose mean actor entropy (`task_actor_entropy`) was below H, when the policy left
+near-uniform ("never" if it did not). A run dir's metrics.jsonl or an archived metrics.jsonl.gz.
 """
 
 import argparse
@@ -41,7 +42,7 @@ def span(records: list[dict], path: Path) -> tuple[str, float]:
             (train[-1]["time"] - train[0]["time"]) / 60)
 
 
-def row(path: Path, curve: bool = False) -> str:
+def row(path: Path, curve: bool = False, entropy_below: float | None = None) -> str:
     try:
         records = read_records(log_of(path))
     except EOFError:
@@ -70,6 +71,10 @@ def row(path: Path, curve: bool = False) -> str:
              str(last), str(updates), f"{rate:.1f}", f"{mean[last]:.3f}"]
     if curve:
         cells.append(" ".join(f"{v:.2f}" for v in mean.values()))
+    if entropy_below is not None:
+        logged = [r for r in train if "task_actor_entropy" in r]  # Dreamer's; IMPALA logs none
+        below = [r["updates"] for r in logged if r["task_actor_entropy"] < entropy_below]
+        cells.append(str(below[0]) if below else "never" if logged else "-")
     return "| " + " | ".join(cells) + " |"
 
 
@@ -79,11 +84,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("runs", nargs="+", type=Path)
     parser.add_argument("--curve", action="store_true",
                         help="add the mean success at every evaluation, in order")
+    parser.add_argument("--entropy-below", type=float, metavar="H",
+                        help="add the first update whose actor entropy was below H")
     args = parser.parse_args(argv)
     rows = []
     for path in args.runs:
         try:
-            rows.append(row(path, args.curve))
+            rows.append(row(path, args.curve, args.entropy_below))
         except (OSError, ValueError) as e:
             print(f"run_times: {e}", file=sys.stderr)
             return 1
@@ -91,7 +98,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"run_times: {path}: a malformed record ({type(e).__name__}: {e})",
                   file=sys.stderr)
             return 1
-    header = HEADER + (" mean success at each evaluation |" if args.curve else "")
+    header = (HEADER + (" mean success at each evaluation |" if args.curve else "")
+              + (f" first update with actor entropy < {args.entropy_below:g} |"
+                 if args.entropy_below is not None else ""))
     print("\n".join([header, "|" + "---|" * (header.count("|") - 1), *rows]))
     return 0
 

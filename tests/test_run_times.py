@@ -67,6 +67,13 @@ def test_a_finished_run_gives_its_row_and_an_unfinished_one_an_error(tmp_path, r
     curve = run("--curve", tmp_path / "done").stdout.splitlines()
     assert curve[0].endswith("| mean success at each evaluation |") and curve[1].count("---") == 11
     assert curve[2].endswith("| 0.750 | 0.75 |")
+    entropies = {100: 2.0, 600: 1.7, 1200: 1.2}
+    write_log(tmp_path / "entropy", [{**r, "task_actor_entropy": entropies[r["updates"]]}
+                                     if r["kind"] == "train" else r for r in records])
+    for below, cell in ((1.8, "600"), (1.0, "never")):
+        lines = run("--entropy-below", below, tmp_path / "entropy", tmp_path / "done").stdout.splitlines()
+        assert lines[0].endswith(f"| first update with actor entropy < {below:g} |")
+        assert lines[2].endswith(f"| 0.750 | {cell} |") and lines[3].endswith("| 0.750 | - |")
 
     write_log(tmp_path / "no-evals", [r for r in records if r["kind"] != "eval"])
     result = run(tmp_path / "no-evals")
