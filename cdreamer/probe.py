@@ -6,6 +6,13 @@ actions, fixed env seeds (none a training or evaluation seed), so the figures co
 not data; the table gives each loss also as a multiple of the lowest any probed run reached on
 that task. A replay rule that drops a task's episodes shows here as that task's losses rising,
 whether or not its greedy success has fallen yet.
+
+Where some probe episodes reach the goal (they end terminal with a positive reward), three more
+columns say whether the model can *imagine* reaching it, which the actor-critic needs: at those
+goal steps the KL from prior to posterior, the reward the reward head gives the posterior, and
+the mean reward it gives the prior's states one step on from the posterior before the goal, with
+the recorded action (GOAL_SAMPLES samples). A posterior that sees the reward while the prior's
+states do not means imagination never meets it (issue 19: MiniHack's blank end-of-game screen).
 """
 
 import argparse
@@ -21,9 +28,12 @@ from actors.schedule import expand_tasks
 from cdreamer.run import run_config
 from learner.agent import Agent
 from learner.config import Config
+from learner.maths import categorical_kl
 
 PROBE_SEED_OFFSET = 2 * 10**6  # beside the evaluator's 10**6 offset: never a seed of either
 LOSSES = ("recon_loss", "reward_loss", "cont_loss", "kl")
+GOAL = ("goal_kl", "goal_reward_posterior", "goal_reward_imagined")
+GOAL_SAMPLES = 16
 
 
 def probe_episodes(config: Config, action_dim: int, episodes: int, seed: int
@@ -49,6 +59,32 @@ def world_model_losses(agent: Agent, episodes: list[dict[str, np.ndarray]]) -> d
             for k in LOSSES:
                 totals[k] += float(metrics.get(k, 0.0)) / len(episodes)
     return totals
+
+
+def goal_imagination(agent: Agent, episodes: list[dict[str, np.ndarray]]) -> dict:
+    """GOAL's figures (None without a goal step) and goal_steps, over the episodes' goal steps."""
+    wm, rssm = agent.world_model, agent.world_model.rssm
+    found = {k: [] for k in GOAL}
+    with torch.no_grad():
+        for episode in episodes:
+            end = len(episode["reward"]) - 1
+            if not (episode["is_terminal"][end] and episode["reward"][end] > 0) or end < 1:
+                continue
+            batch = {k: torch.as_tensor(v)[None] for k, v in episode.items() if k != "is_last"}
+            post, prior = rssm.observe(wm.encoder(batch["obs"]), batch["action"].float(),
+                                       batch["is_first"])
+            found["goal_kl"].append(float(categorical_kl(post["logits"], prior["logits"])[0, end]))
+            found["goal_reward_posterior"].append(float(wm.reward_head(rssm.feat(_at(post, end, 1)))[0]))
+            action = batch["action"][:, end].float().expand(GOAL_SAMPLES, -1)
+            imagined = rssm.img_step(_at(post, end - 1, GOAL_SAMPLES), rssm.img_in_action(action))
+            found["goal_reward_imagined"].append(float(wm.reward_head(rssm.feat(imagined)).mean()))
+    return {"goal_steps": len(found["goal_kl"]),
+            **{k: float(np.mean(v)) if v else None for k, v in found.items()}}
+
+
+def _at(states: dict[str, torch.Tensor], t: int, n: int) -> dict[str, torch.Tensor]:
+    """Step t of one sequence's states [1, T, ...], repeated n times: [n, ...]."""
+    return {k: v[:, t].expand(n, *v.shape[2:]) for k, v in states.items()}
 
 
 def load_run(run_dir: Path) -> tuple[Config, Path]:
@@ -83,7 +119,8 @@ def probe(run_dirs: list[Path], episodes: int = 10, seed: int = 0) -> list[dict]
         for task, task_episodes in data.items():
             rows.append({"run": str(run_dir), "method": config.method or "", "seed": config.seed,
                          "updates": int(state["updates"]), "task": task,
-                         **world_model_losses(agent, task_episodes)})
+                         **world_model_losses(agent, task_episodes),
+                         **goal_imagination(agent, task_episodes)})
     return rows
 
 
@@ -98,11 +135,12 @@ def table(rows: list[dict]) -> str:
     task across the rows."""
     lowest = {(r["task"], k): min(o[k] for o in rows if o["task"] == r["task"])
               for r in rows for k in LOSSES}
-    lines = ["| run | updates | task | " + " | ".join(LOSSES) + " |",
-             "|---|---|---|" + "---|" * len(LOSSES)]
+    lines = ["| run | updates | task | " + " | ".join(LOSSES) + " | goal steps | " + " | ".join(GOAL) + " |",
+             "|---|---|---|" + "---|" * (len(LOSSES) + 1 + len(GOAL))]
     for r in rows:
         cells = [f"{r[k]:.3g} ({r[k] / lowest[r['task'], k]:.1f}x)" if lowest[r["task"], k] > 0
                  else f"{r[k]:.3g}" for k in LOSSES]
+        cells += [str(r["goal_steps"]), *("-" if r[k] is None else f"{r[k]:.3g}" for k in GOAL)]
         lines.append(f"| {r['run']} | {r['updates']} | {r['task']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

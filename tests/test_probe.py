@@ -136,3 +136,22 @@ def test_a_run_on_a_named_sequence_is_probed_on_its_tasks():
     action_dim = sequence_spec(expand_tasks(["minigrid3"]), "symbolic").action_dim
     episodes = probe_episodes(cfg, action_dim, episodes=1, seed=0)
     assert list(episodes) == expand_tasks(["minigrid3"]) and len(expand_tasks(["minigrid3"])) == 3
+
+
+def test_goal_imagination_counts_the_goal_steps_and_scores_them(tmp_path):
+    """The goal columns cover exactly the episodes that end terminal with a reward; an untrained
+    model's zero-initialised reward head gives 0 there, posterior and prior alike."""
+    from cdreamer.probe import goal_imagination
+    cfg = load(["minigrid3-cpu"], ['run.tasks=["MiniGrid-Empty-5x5-v0"]', "run.steps_per_task=[1000]",
+                                   "run.time_limit=60"])
+    spec = sequence_spec(["MiniGrid-Empty-5x5-v0"], "symbolic")
+    episodes = probe_episodes(cfg, spec.action_dim, episodes=12, seed=0)["MiniGrid-Empty-5x5-v0"]
+    goals = sum(bool(e["is_terminal"][-1] and e["reward"][-1] > 0) for e in episodes)
+    assert 0 < goals < len(episodes)  # random actions: some reach it in 60 steps, some not
+    torch.manual_seed(0)
+    found = goal_imagination(Agent(*spec[:3], cfg).eval(), episodes)
+    assert found["goal_steps"] == goals
+    assert found["goal_kl"] > 0
+    assert abs(found["goal_reward_posterior"]) < 1e-6 and abs(found["goal_reward_imagined"]) < 1e-6
+    assert goal_imagination(Agent(*spec[:3], cfg).eval(), [e for e in episodes if e["reward"][-1] <= 0]) == \
+        {"goal_steps": 0, "goal_kl": None, "goal_reward_posterior": None, "goal_reward_imagined": None}
