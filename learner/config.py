@@ -197,7 +197,7 @@ NON_NEGATIVE = (
 MAX_LEARNER_THREADS = 256  # torch starts that many OpenMP threads at its first parallel op
 # What the error adds where "invalid value" alone would not say why.
 WHY = {
-    "run.learner_threads": f" (0 to {MAX_LEARNER_THREADS}; 0: as many as run.learner_cpus)",
+    "run.learner_threads": f" (0 to {MAX_LEARNER_THREADS}; 0: run.learner_cpus rounded down, at least 1)",
     "behavior.horizon": " (at least 1; 2 with behavior.returns=arrival, which pairs R_t+1 "
                         "with v_t, so 1 would leave the actor no target)",
     "plan2explore.separate_policies": " (needs plan2explore.enabled=true)",
