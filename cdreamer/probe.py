@@ -74,10 +74,10 @@ def goal_imagination(agent: Agent, episodes: list[dict[str, np.ndarray]]) -> dic
             post, prior = rssm.observe(wm.encoder(batch["obs"]), batch["action"].float(),
                                        batch["is_first"])
             found["goal_kl"].append(float(categorical_kl(post["logits"], prior["logits"])[0, end]))
-            found["goal_reward_posterior"].append(float(wm.reward_head(rssm.feat(_at(post, end, 1)))[0]))
+            found["goal_reward_posterior"].append(float(wm.reward(rssm.feat(_at(post, end, 1)))[0]))
             action = batch["action"][:, end].float().expand(GOAL_SAMPLES, -1)
             imagined = rssm.img_step(_at(post, end - 1, GOAL_SAMPLES), rssm.img_in_action(action))
-            found["goal_reward_imagined"].append(float(wm.reward_head(rssm.feat(imagined)).mean()))
+            found["goal_reward_imagined"].append(float(wm.reward(rssm.feat(imagined)).mean()))
     return {"goal_steps": len(found["goal_kl"]),
             **{k: float(np.mean(v)) if v else None for k, v in found.items()}}
 

@@ -226,7 +226,7 @@ class Agent(nn.Module):
     def _behaviors(self):
         """(name, actor-critic, reward_fn) for each policy being trained this step."""
         wm, p2e = self.world_model, self.config.plan2explore
-        extrinsic = lambda feat, actions: wm.reward_head(feat)
+        extrinsic = lambda feat, actions: wm.reward(feat)
         if self.explore is None:
             return [("task", self.task_behavior, extrinsic)]
         intrinsic = lambda feat, actions: self.explore.intrinsic(feat, actions)

@@ -150,6 +150,11 @@ def config_changes(old: Mapping, new: Mapping, where: str = "",
     return out
 
 
+# Settings added after runs were archived, with the value that reproduces those runs.
+SETTINGS_ADDED_LATER = (("run", "learner_threads", 0),                   # issue 18
+                        ("world_model", "head_inputs", "deter_stoch"))  # issue 19
+
+
 def from_snapshot(snapshot: Mapping, overrides: Iterable[str] = (), path: Path = PRESETS) -> Config:
     """A config a run saved (`to_dict()`), checked again. It must hold every key: a snapshot
     without some was made by an older version, whose behaviour for them today's defaults
@@ -158,8 +163,9 @@ def from_snapshot(snapshot: Mapping, overrides: Iterable[str] = (), path: Path =
         raise ValueError(f"expected a mapping of settings, got {type(snapshot).__name__}")
     if isinstance(snapshot.get("compile"), bool):  # before it named a backend (issue 18)
         snapshot = {**snapshot, "compile": "inductor" if snapshot["compile"] else "none"}
-    if isinstance(snapshot.get("run"), Mapping) and "learner_threads" not in snapshot["run"]:
-        snapshot = {**snapshot, "run": {**snapshot["run"], "learner_threads": 0}}  # issue 18: 0 is the old behaviour
+    for section, key, old_value in SETTINGS_ADDED_LATER:
+        if isinstance(snapshot.get(section), Mapping) and key not in snapshot[section]:
+            snapshot = {**snapshot, section: {**snapshot[section], key: old_value}}
     data = yaml.safe_load(path.read_text())["defaults"]
     missing = sorted(_keys(data) - _keys(snapshot))
     if missing:
@@ -213,6 +219,7 @@ CHOICES = {
     "world_model.recon": ("gaussian", "mse"),
     "world_model.reward_head": ("mse", "symlog_twohot"),
     "world_model.reward_clip": ("tanh", "identity"),
+    "world_model.head_inputs": ("deter_stoch", "deter"),
     "behavior.critic_head": ("mse", "symlog_twohot"),
     "behavior.critic_target": ("slow", "fast"),
     "behavior.returns": ("arrival", "next"),

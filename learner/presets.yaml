@@ -48,6 +48,7 @@ defaults:
     reward_scale: 1.0
     cont_scale: 1.0
     recon_only: false      # only the decoder shapes the RSSM; no continue head
+    head_inputs: deter_stoch  # what the reward and continue heads see: deter_stoch (the authors') | deter
   behavior:
     horizon: 15
     discount: 0.99

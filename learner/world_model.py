@@ -1,5 +1,5 @@
 """Encoder, RSSM, decoder and reward/continue heads; each head's output and loss is a setting
-(`world_model.kl`, `recon`, `reward_head`, `reward_clip`), the presets pick them.
+(`world_model.kl`, `recon`, `reward_head`, `reward_clip`, `head_inputs`), the presets pick them.
 
 Batch (from the replay server): obs [B, T, ...], action [B, T, A] one-hot, reward [B, T],
 is_first / is_terminal [B, T] bool, valid [B, T] bool (false on padding).
@@ -11,7 +11,7 @@ from torch.nn import functional as F
 
 from learner.maths import (kl_balanced, kl_free_bits, masked_mean, symexp, symlog, twohot_bins,
                            twohot_loss, twohot_mean)
-from learner.nets import make_encoder_decoder, mlp
+from learner.nets import OneHotFeat, make_encoder_decoder, mlp
 from learner.rssm import RSSM
 
 BATCH_FIELDS = ("obs", "action", "reward", "is_first", "is_terminal")
@@ -57,21 +57,36 @@ class WorldModel(nn.Module):
         feat = model.deter + model.stoch * model.classes
         self.encoder, self.decoder = make_encoder_decoder(obs_shape, obs_dtype, feat, model)
         self.rssm = RSSM(action_dim, self.encoder.out_dim, model)
-        self.reward_head = ScalarHead(feat, model, self.cfg.reward_head)
+        # dreamerv3's `inputs` of reward_head and cont_head: [deter, stoch] or [deter] alone.
+        self.deter_heads = self.cfg.head_inputs == "deter"
+        head = model.deter if self.deter_heads else feat
+        self.reward_head = ScalarHead(head, model, self.cfg.reward_head)
         # The squared-error decoders' scale: 0.5 makes it -log N(x; mean, 1) up to a constant.
         self.recon_scale = 0.5 if self.cfg.recon == "gaussian" else 1.0
         self.cont_head = None if self.cfg.recon_only else mlp(
-            feat, 1, model.units, model.layers, model.norm, model.act)
+            head, 1, model.units, model.layers, model.norm, model.act)
         self.obs_shape, self.obs_dtype, self.action_dim = tuple(obs_shape), obs_dtype, action_dim
 
     def reward_target(self, reward: torch.Tensor) -> torch.Tensor:
         return torch.tanh(reward) if self.cfg.reward_clip == "tanh" else reward
 
-    def cont(self, feat: torch.Tensor) -> torch.Tensor:
+    def head_input(self, feat: torch.Tensor | OneHotFeat) -> torch.Tensor | OneHotFeat:
+        """What the reward and continue heads see of features [*, F]: all, or deter [*, D]. With
+        deter alone they predict from what the prior knows before the step's observation, so
+        imagination gets the rewards of steps whose frames say nothing (NLE's blank last frame)."""
+        if not self.deter_heads:
+            return feat
+        return feat.deter if isinstance(feat, OneHotFeat) else feat[..., :self.rssm.deter]
+
+    def reward(self, feat: torch.Tensor | OneHotFeat) -> torch.Tensor:
+        """The predicted reward [*] of arriving at states with features [*, F]."""
+        return self.reward_head(self.head_input(feat))
+
+    def cont(self, feat: torch.Tensor | OneHotFeat) -> torch.Tensor:
         """Probability that the state is not terminal, [*]."""
         if self.cont_head is None:
             return torch.ones(feat.shape[:-1], device=feat.device)
-        return torch.sigmoid(self.cont_head(feat).squeeze(-1))
+        return torch.sigmoid(self.cont_head(self.head_input(feat)).squeeze(-1))
 
     @torch.compiler.disable  # reads values (the grid check) and raises: not for a graph
     def check_batch(self, batch: dict[str, torch.Tensor]) -> None:
@@ -107,7 +122,7 @@ class WorldModel(nn.Module):
         recon = masked_mean(self.decoder.loss(feat, batch["obs"]), mask)
         if self.decoder.squared_error:
             recon = self.recon_scale * recon
-        head_feat = feat.detach() if self.cfg.recon_only else feat
+        head_feat = self.head_input(feat.detach() if self.cfg.recon_only else feat)
         reward = masked_mean(self.reward_head.loss(
             head_feat, self.reward_target(batch["reward"].float())), mask)
         loss = recon + self.cfg.reward_scale * reward
@@ -115,7 +130,7 @@ class WorldModel(nn.Module):
         if self.cont_head is not None:
             target = 1.0 - batch["is_terminal"].float()
             cont = masked_mean(F.binary_cross_entropy_with_logits(
-                self.cont_head(feat).squeeze(-1), target, reduction="none"), mask)
+                self.cont_head(head_feat).squeeze(-1), target, reduction="none"), mask)
             loss = loss + self.cfg.cont_scale * cont
             metrics["cont_loss"] = cont
         if self.cfg.kl == "free_bits":

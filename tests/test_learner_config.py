@@ -86,3 +86,13 @@ def test_learner_threads_is_a_count_and_a_snapshot_without_it_keeps_the_old_thre
     assert config_changes(old, two, ignore=SPEED_ONLY) == []  # one method in a report
     del old["run"]["learner_threads"]  # saved before issue 18 added it
     assert from_snapshot(old).run.learner_threads == 0
+
+
+def test_head_inputs_is_a_choice_and_a_snapshot_without_it_keeps_the_authors_heads():
+    from learner.config import from_snapshot
+    assert load(["minihack4-cpu"], ["world_model.head_inputs=deter"]).world_model.head_inputs == "deter"
+    with pytest.raises(ValueError, match=r"world_model.head_inputs: invalid value 'stoch'.*'deter'"):
+        load(["minihack4-cpu"], ["world_model.head_inputs=stoch"])
+    old = load(["minigrid3-cpu"]).to_dict()
+    del old["world_model"]["head_inputs"]  # saved before issue 19 added it
+    assert from_snapshot(old).world_model.head_inputs == "deter_stoch"

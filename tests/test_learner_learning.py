@@ -72,7 +72,7 @@ def test_reward_is_predicted_where_earned_and_the_imagined_policy_walks_right():
     with torch.no_grad():
         post, _ = agent.world_model.rssm.observe(agent.world_model.encoder(batch["obs"]),
                                                  batch["action"], batch["is_first"])
-        predicted = agent.world_model.reward_head(agent.world_model.rssm.feat(post))[0]
+        predicted = agent.world_model.reward(agent.world_model.rssm.feat(post))[0]
     assert predicted[-1] > 0.5 and predicted[:-1].abs().max() < 0.25, predicted
 
     # The policy, acting greedily through its own recurrent state, walks to the goal.

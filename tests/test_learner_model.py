@@ -187,6 +187,41 @@ def test_without_recon_only_reward_loss_shapes_the_representation():
     assert _nonzero(_grads(metrics["reward_loss"], list(wm.encoder.parameters())))
 
 
+@pytest.mark.parametrize("algo", ALGOS)
+def test_deter_heads_predict_a_step_without_its_observation(algo):
+    """head_inputs=deter: the reward and continue of arriving at obs[t] come from deter[t],
+    which the prior has before obs[t]; changing the last frame changes neither. With the
+    authors' deter_stoch it changes both (the posterior's stoch sees the frame)."""
+    shape, dtype = OBS["vector"]
+    batch = make_batch(b=1, t=6)
+    changed = {**batch, "obs": batch["obs"].clone()}
+    changed["obs"][:, -1] = 0.0  # NLE's blank end-of-game frame
+    for inputs, same in (("deter", True), ("deter_stoch", False)):
+        torch.manual_seed(0)
+        wm = WorldModel(shape, dtype, A, config(algo, overrides=[f"world_model.head_inputs={inputs}"]))
+        with torch.no_grad():
+            wm.reward_head.net[-1].weight.normal_()  # dreamerv3 zero-initialises it
+            outputs = []
+            for b in (batch, changed):
+                torch.manual_seed(1)  # the same posterior samples
+                _, _, post = wm.loss(b)
+                feat = wm.rssm.feat(post)
+                outputs.append((wm.reward(feat), wm.cont(feat)))
+        (reward, cont), (reward2, cont2) = outputs
+        torch.testing.assert_close(reward[:, :-1], reward2[:, :-1])
+        assert torch.equal(reward[:, -1], reward2[:, -1]) is same, inputs
+        assert torch.equal(cont[:, -1], cont2[:, -1]) is same, inputs
+
+
+def test_deter_heads_take_imagined_one_hot_features():
+    wm = WorldModel(*OBS["vector"], A, config("dreamerv3", overrides=["world_model.head_inputs=deter"]))
+    state = wm.rssm.initial(3)
+    state["stoch"][..., 0] = 1.0
+    onehot, dense = wm.rssm.onehot_feat(state), wm.rssm.feat(state)
+    torch.testing.assert_close(wm.reward(onehot), wm.reward(dense))
+    torch.testing.assert_close(wm.cont(onehot), wm.cont(dense))
+
+
 # --- 2. observation kinds ------------------------------------------------------------------
 
 @pytest.mark.parametrize("shape,dtype,kind", [
@@ -848,7 +883,7 @@ def test_separate_explorer_learns_the_mixed_reward_and_the_task_actor_the_task_r
     actions = F.one_hot(torch.randint(0, A, (6, 5)), A).float()
     rewards = {name: fn(feat, actions) for name, _, fn in agent._behaviors()}
     with torch.no_grad():
-        extrinsic = agent.world_model.reward_head(feat)
+        extrinsic = agent.world_model.reward(feat)
         intrinsic = agent.explore.intrinsic(feat, actions)
         torch.testing.assert_close(rewards["task"], extrinsic)
         torch.testing.assert_close(rewards["explore"], 0.3 * intrinsic + 0.7 * extrinsic)

@@ -123,7 +123,7 @@ def test_behavior_loss_equals_the_dense_reference(algo, slowreg):
         for p in [*ac.critic.parameters(), *ac.slow_critic.parameters(), *ac.actor.parameters()]:
             p.add_(0.3 * torch.randn(p.shape, generator=gen))
     start_cont = (torch.arange(n) % 3 != 0).float()
-    reward_fn = lambda feat, actions: wm.reward_head(feat) + actions[..., 0]
+    reward_fn = lambda feat, actions: wm.reward(feat) + actions[..., 0]
     results = []
     for loss_fn in (ac.loss, lambda *a: _reference_loss(ac, *a)):
         ac.return_range.zero_()
