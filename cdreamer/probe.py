@@ -13,6 +13,10 @@ goal steps the KL from prior to posterior, the reward the reward head gives the 
 the mean reward it gives the prior's states one step on from the posterior before the goal, with
 the recorded action (GOAL_SAMPLES samples). A posterior that sees the reward while the prior's
 states do not means imagination never meets it (issue 19: MiniHack's blank end-of-game screen).
+
+For grid observations the last column names the values of the grid's first channel (Minigrid's
+object, MiniHack's character) that the posterior's reconstruction gets wrong most often: a
+goal the model never draws is a goal it cannot predict reaching.
 """
 
 import argparse
@@ -28,12 +32,14 @@ from actors.schedule import expand_tasks
 from cdreamer.run import run_config
 from learner.agent import Agent
 from learner.config import Config
+from learner.nets import GridDecoder
 from learner.maths import categorical_kl
 
 PROBE_SEED_OFFSET = 2 * 10**6  # beside the evaluator's 10**6 offset: never a seed of either
 LOSSES = ("recon_loss", "reward_loss", "cont_loss", "kl")
 GOAL = ("goal_kl", "goal_reward_posterior", "goal_reward_imagined")
 GOAL_SAMPLES = 16
+WORST_DECODED = 3  # values the table names
 
 
 def probe_episodes(config: Config, action_dim: int, episodes: int, seed: int
@@ -82,6 +88,40 @@ def goal_imagination(agent: Agent, episodes: list[dict[str, np.ndarray]]) -> dic
             **{k: float(np.mean(v)) if v else None for k, v in found.items()}}
 
 
+def grid_decoding(agent: Agent, episodes: list[dict[str, np.ndarray]]) -> dict[int, list] | None:
+    """{value: [cells, accuracy]} of the first channel of grid observations [T, *grid, C]: of
+    the cells holding each value, the fraction the posterior's reconstruction (argmax) gets
+    right. None for other observations."""
+    wm = agent.world_model
+    if not isinstance(wm.decoder, GridDecoder):
+        return None
+    cells, right = {}, {}
+    with torch.no_grad():
+        for episode in episodes:
+            batch = {k: torch.as_tensor(v)[None] for k, v in episode.items() if k != "is_last"}
+            post, _ = wm.rssm.observe(wm.encoder(batch["obs"]), batch["action"].float(),
+                                      batch["is_first"])
+            truth = batch["obs"][..., 0].long()
+            correct = wm.decoder(wm.rssm.feat(post))[..., 0, :].argmax(-1) == truth
+            for value in truth.unique().tolist():
+                where = truth == value
+                cells[value] = cells.get(value, 0) + int(where.sum())
+                right[value] = right.get(value, 0) + int(correct[where].sum())
+    return {v: [cells[v], right[v] / cells[v]] for v in sorted(cells)}
+
+
+def _worst(decoded: dict[int, list] | None) -> str:
+    if not decoded:
+        return "-"
+    worst = sorted(decoded.items(), key=lambda kv: (kv[1][1], -kv[1][0]))[:WORST_DECODED]
+    return ", ".join(f"{_name(v)} {acc:.2f} of {n}" for v, (n, acc) in worst)
+
+
+def _name(value: int) -> str:
+    """A MiniHack character as itself, other values as numbers."""
+    return repr(chr(value)) if 33 <= value < 127 else str(value)
+
+
 def _at(states: dict[str, torch.Tensor], t: int, n: int) -> dict[str, torch.Tensor]:
     """Step t of one sequence's states [1, T, ...], repeated n times: [n, ...]."""
     return {k: v[:, t].expand(n, *v.shape[2:]) for k, v in states.items()}
@@ -120,7 +160,8 @@ def probe(run_dirs: list[Path], episodes: int = 10, seed: int = 0) -> list[dict]
             rows.append({"run": str(run_dir), "method": config.method or "", "seed": config.seed,
                          "updates": int(state["updates"]), "task": task,
                          **world_model_losses(agent, task_episodes),
-                         **goal_imagination(agent, task_episodes)})
+                         **goal_imagination(agent, task_episodes),
+                         "decoded": grid_decoding(agent, task_episodes)})
     return rows
 
 
@@ -135,12 +176,14 @@ def table(rows: list[dict]) -> str:
     task across the rows."""
     lowest = {(r["task"], k): min(o[k] for o in rows if o["task"] == r["task"])
               for r in rows for k in LOSSES}
-    lines = ["| run | updates | task | " + " | ".join(LOSSES) + " | goal steps | " + " | ".join(GOAL) + " |",
-             "|---|---|---|" + "---|" * (len(LOSSES) + 1 + len(GOAL))]
+    lines = ["| run | updates | task | " + " | ".join(LOSSES) + " | goal steps | " + " | ".join(GOAL)
+             + " | worst decoded (accuracy of cells) |",
+             "|---|---|---|" + "---|" * (len(LOSSES) + 2 + len(GOAL))]
     for r in rows:
         cells = [f"{r[k]:.3g} ({r[k] / lowest[r['task'], k]:.1f}x)" if lowest[r["task"], k] > 0
                  else f"{r[k]:.3g}" for k in LOSSES]
-        cells += [str(r["goal_steps"]), *("-" if r[k] is None else f"{r[k]:.3g}" for k in GOAL)]
+        cells += [str(r["goal_steps"]), *("-" if r[k] is None else f"{r[k]:.3g}" for k in GOAL),
+                  _worst(r["decoded"])]
         lines.append(f"| {r['run']} | {r['updates']} | {r['task']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -80,6 +80,17 @@ def test_each_model_predicts_the_task_it_was_trained_on_best(tmp_path):
     for task, other in (TASKS, TASKS[::-1]):
         assert recon[str(runs[task]), task] < recon[str(runs[other]), task], recon
     assert "| run | updates | task |" in done.stdout  # the table, with each loss's multiple
+    # Per object id, the cells holding it and the fraction the reconstruction got right.
+    probed = probe_episodes(cfg, spec[2], episodes=3, seed=0)
+    for r in rows:
+        objects = np.concatenate([e["obs"][..., 0].ravel() for e in probed[r["task"]]])
+        ids, counts = np.unique(objects, return_counts=True)
+        assert {int(k): n for k, (n, _) in r["decoded"].items()} == dict(zip(ids.tolist(), counts.tolist()))
+        assert all(0.0 <= acc <= 1.0 for _, acc in r["decoded"].values())
+        if r["run"] == str(runs[r["task"]]):  # walls and floor, learned on this task
+            common = str(int(ids[counts.argmax()]))
+            assert r["decoded"][common][1] > 0.9, r["decoded"]
+    assert "worst decoded" in done.stdout
 
     again = cdreamer_probe(*runs.values(), "--episodes", 3, "--out", tmp_path / "again.json")
     assert again.returncode == 0, again.stderr
