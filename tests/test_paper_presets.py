@@ -3,14 +3,13 @@ DreamerV2 table (reference.md), and a CPU smoke run of each through `cdreamer tr
 (real Ray with 2 CPUs, replay server, actor workers, learner and evaluator).
 
 The smoke keeps what makes the presets paper scale: the full-size model, 64x64 pixels, every
-task of the sequence, the 100-step time limit. It cuts the budgets to 1512 env steps (divisible
-by 3, 4 and 8 tasks), and the batch to 2 x 50: a paper batch (16 x 50) update of this model
-takes 43 to 70 s on these 2 shared cores (docs/bench/paper_presets.md), a 2 x 50 one 7 to 9 s.
-The pacing allows exactly one update, whatever the machine's speed: at train ratio 0.08 an
-update accounts for 1250 env steps, so the first is due at 1500 (prefill 250 + 1250), and
-`run.max_lead` holds the actors there until it is done; the second would need 2750 steps
-received, more than the 1512 of the schedule plus the most the actors can overshoot it (their
-last calls, 2 x 4 envs x 25 steps, and the episodes then still open, 2 x 4 x 100 steps: 1000).
+task of the sequence, the 100-step time limit. It cuts the budgets to 3000 env steps, and the
+batch to 2 x 50: a paper batch (16 x 50) update of this model takes 43 to 70 s on these 2
+shared cores (docs/bench/paper_presets.md), a 2 x 50 one 7 to 9 s. The pacing allows exactly
+one update, whatever the machine's speed: `run.max_lead` holds the actors at 2500 steps until it
+is done, and the second would need 4500 steps received, more than the 3000 of the schedule plus
+the most the actors can overshoot it (their last calls, 2 x 4 envs x 25 steps, and the episodes
+then still open, 2 x 4 x 100 steps: 1000).
 """
 
 import subprocess
@@ -45,9 +44,9 @@ COMMON = {"algo": "dreamerv2", "precision": "float32", "batch_size": 16, "batch_
           "behavior.slow_critic_every": 100, "behavior.slow_critic_mix": 1.0,
           "run.obs_mode": "pixels", "run.time_limit": 100, "replay.prefill": 10_000}
 
-TOTAL, PREFILL = 1512, 250  # env steps of the smoke run; random acting before any update
-SMOKE = ["batch_size=2", "train_ratio=0.08",  # 2 x 50 rows per update: one per 1250 env steps
-         f"replay.prefill={PREFILL}", "run.max_lead=1250", f"eval.every={TOTAL}",
+TOTAL, PREFILL = 3000, 500  # env steps of the smoke run; random acting before any update
+SMOKE = ["batch_size=2", "train_ratio=0.05",  # 2 x 50 rows per update: one per 2000 env steps
+         f"replay.prefill={PREFILL}", "run.max_lead=2000", f"eval.every={TOTAL}",
          "eval.episodes=1", "learner.log_every=1", "learner.publish_every=1", "replay.fsync=false"]
 
 
