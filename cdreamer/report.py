@@ -24,7 +24,7 @@ from cdreamer import plots
 from cdreamer.aggregate import permutation_test, summarize
 from cdreamer.metrics import DENOMINATORS, PERFORMANCE, IncompleteRun, RunCurves, curves_from_records, run_metrics
 from cdreamer.records import log_path, read_records
-from learner.config import config_changes
+from learner.config import config_changes, with_later_settings
 
 SUMMARY_METRICS = ["average_performance", "forgetting", "forward_transfer_paper",
                    "forward_transfer_continual_world"]
@@ -50,15 +50,16 @@ def load_runs(run_dirs: list[Path], performance: str) -> tuple[list[tuple[Path, 
 
 
 def run_settings(run_dir: Path) -> dict | None:
-    """The run's config.yaml without its seed (what its method's runs must share), or None
-    where it has none (logs archived before config.yaml was)."""
+    """The run's config.yaml without its seed (what its method's runs must share), settings
+    added since it was saved filled in as it ran, or None where it has none (logs archived
+    before config.yaml was)."""
     path = Path(run_dir) / "config.yaml"
     if not path.exists():
         return None
     config = yaml.safe_load(path.read_text())
     if not isinstance(config, dict):
         raise ValueError(f"{path}: not a mapping of settings")
-    return {k: v for k, v in config.items() if k != "seed"}
+    return {k: v for k, v in with_later_settings(config).items() if k != "seed"}
 
 
 def build(run_dirs: list[Path], ref_dirs: list[Path] = (), performance: str = "success",

@@ -155,17 +155,24 @@ SETTINGS_ADDED_LATER = (("run", "learner_threads", 0),                   # issue
                         ("world_model", "head_inputs", "deter_stoch"))  # issue 19
 
 
+def with_later_settings(snapshot: Mapping) -> dict:
+    """A saved config with the settings added since in the form that reproduces its run."""
+    snapshot = dict(snapshot)
+    if isinstance(snapshot.get("compile"), bool):  # before it named a backend (issue 18)
+        snapshot["compile"] = "inductor" if snapshot["compile"] else "none"
+    for section, key, old_value in SETTINGS_ADDED_LATER:
+        if isinstance(snapshot.get(section), Mapping) and key not in snapshot[section]:
+            snapshot[section] = {**snapshot[section], key: old_value}
+    return snapshot
+
+
 def from_snapshot(snapshot: Mapping, overrides: Iterable[str] = (), path: Path = PRESETS) -> Config:
     """A config a run saved (`to_dict()`), checked again. It must hold every key: a snapshot
     without some was made by an older version, whose behaviour for them today's defaults
     need not reproduce (issue 16 added loss settings whose defaults are DreamerV2's)."""
     if not isinstance(snapshot, Mapping):
         raise ValueError(f"expected a mapping of settings, got {type(snapshot).__name__}")
-    if isinstance(snapshot.get("compile"), bool):  # before it named a backend (issue 18)
-        snapshot = {**snapshot, "compile": "inductor" if snapshot["compile"] else "none"}
-    for section, key, old_value in SETTINGS_ADDED_LATER:
-        if isinstance(snapshot.get(section), Mapping) and key not in snapshot[section]:
-            snapshot = {**snapshot, section: {**snapshot[section], key: old_value}}
+    snapshot = with_later_settings(snapshot)
     data = yaml.safe_load(path.read_text())["defaults"]
     missing = sorted(_keys(data) - _keys(snapshot))
     if missing:

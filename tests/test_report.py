@@ -230,6 +230,21 @@ def test_runs_of_one_method_label_with_other_settings_are_not_pooled(tmp_path):
     assert "not a mapping" in reasons[str(runs[3])]
 
 
+def test_a_run_saved_before_a_setting_existed_is_compared_as_it_ran(tmp_path):
+    """world_model.head_inputs came with issue 19: a run without it ran deter_stoch, so it
+    pools with deter_stoch runs and not with deter ones."""
+    runs = [write_run(tmp_path / f"s{seed}", log(RUN, method="dreamerv3/fifo", seed=seed))
+            for seed in range(3)]
+    before = {"seed": 0, "method": "", "world_model": {"kl": "free_bits"}}
+    (runs[0] / "config.yaml").write_text(json.dumps(before))
+    for seed, inputs in ((1, "deter_stoch"), (2, "deter")):
+        (runs[seed] / "config.yaml").write_text(json.dumps(
+            {**before, "seed": seed, "world_model": {"kl": "free_bits", "head_inputs": inputs}}))
+    report, _ = build(runs)
+    assert [r["run_dir"] for r in report["methods"]["dreamerv3/fifo"]["runs"]] == [str(runs[0]), str(runs[1])]
+    assert "world_model.head_inputs: 'deter_stoch' -> 'deter'" in report["skipped"][0]["reason"]
+
+
 def without_run_dirs(report):
     return {method: {**m, "runs": [{k: v for k, v in r.items() if k != "run_dir"} for r in m["runs"]]}
             for method, m in report["methods"].items()}
