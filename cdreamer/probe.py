@@ -114,7 +114,7 @@ def _worst(decoded: dict[int, list] | None) -> str:
     if not decoded:
         return "-"
     worst = sorted(decoded.items(), key=lambda kv: (kv[1][1], -kv[1][0]))[:WORST_DECODED]
-    return ", ".join(f"{_name(v)} {acc:.2f} of {n}" for v, (n, acc) in worst)
+    return ", ".join(f"{_name(int(v))} {acc:.2f} of {n}" for v, (n, acc) in worst)  # JSON: str keys
 
 
 def _name(value: int) -> str:

@@ -6,12 +6,17 @@ autoencoder on the frames of random Room-Random-5x5 episodes (limit 20 steps), 6
 (the preset's 4 x 16 batch), Adam 3e-4, through one of three codes of the RSSM feature's size:
 
 - `dense`: a linear projection, no bottleneck beyond its width;
-- `onehot SxC`: S straight-through one-hot groups of C classes alone (the RSSM's stoch, without
-  its deter), for the preset's 16 x 16 and DreamerV3's 32 x 32.
+- `onehot SxC`: S one-hot groups of C classes alone (the shape of the RSSM's stoch, without its
+  deter), for the preset's 16 x 16 and DreamerV3's 32 x 32: each group's argmax with
+  straight-through gradients, not sampled and without unimix, so an easier code than the
+  RSSM's posterior samples (an optimistic bound on how fast the RSSM can learn).
 
-Every 500 steps, on 800 held-out frames: the reconstruction loss (nats per frame) and the
-fraction of cells holding the goal '>' that the reconstruction's argmax draws as '>'. No RSSM,
-no KL, no dynamics: how fast the code alone can learn where the goal is (issue 19).
+The codes' widths differ (dense 384, the feature's; 256; 1024). Every 500 steps, on the last
+800 frames (held out; the episodes are collected in order, so at most one straddles): the
+reconstruction loss (nats per frame) and the fraction of cells holding the goal '>' that the
+reconstruction's argmax draws as '>'. The JSON's `frames` counts all frames, held-out ones
+included. No RSSM, no KL, no dynamics: how fast the code alone can learn where the goal is
+(issue 19).
 """
 
 import argparse
@@ -74,8 +79,9 @@ def train(code: str, stoch: int, classes: int, data: torch.Tensor, updates: int,
                 drawn = decoder(encode(held))[..., 0, :].argmax(-1)
                 loss = float(decoder.loss(encode(held), held).mean())
             goal = held[..., 0].long() == GOAL
+            decoded = float((drawn[goal] == GOAL).float().mean()) if goal.any() else None
             rows.append({"code": code, "stoch": stoch, "classes": classes, "updates": step,
-                         "recon_loss": loss, "goal_decoded": float((drawn[goal] == GOAL).float().mean())})
+                         "recon_loss": loss, "goal_decoded": decoded})
     return rows
 
 
@@ -85,8 +91,10 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=3000)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    if args.updates < 500:
-        parser.error(f"--updates: at least 500 (one measurement), got {args.updates}")
+    if args.updates < 500 or args.updates % 500:
+        parser.error(f"--updates: a positive multiple of 500 (a measurement every 500), got {args.updates}")
+    if args.seed < 0:
+        parser.error(f"--seed: must be >= 0, got {args.seed}")
     torch.set_num_threads(1)
     start, data = time.time(), frames(args.seed)
     rows = [row for code in CODES for row in train(*code, data, args.updates, args.seed)]
@@ -97,7 +105,7 @@ def main() -> None:
     for code, stoch, classes in CODES:
         mine = [r for r in rows if (r["code"], r["stoch"], r["classes"]) == (code, stoch, classes)]
         name = "dense" if code == "dense" else f"one-hot {stoch}x{classes}"
-        print(f"| {name} | " + " | ".join(f"{r['recon_loss']:.2f} / {r['goal_decoded']:.2f}" for r in mine) + " |")
+        print(f"| {name} | " + " | ".join(f"{r['recon_loss']:.2f} / " + ("-" if r["goal_decoded"] is None else f"{r['goal_decoded']:.2f}") for r in mine) + " |")
     print(f"(reconstruction loss / goal decoded; wrote {args.out})")
 
 

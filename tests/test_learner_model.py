@@ -19,7 +19,7 @@ from learner.agent import Agent
 from learner.behavior import ActorCritic, Plan2Explore
 from learner.config import load
 from learner.maths import disagreement, percentile_scale
-from learner.nets import obs_kind
+from learner.nets import GATHER_MIN_ROWS, obs_kind
 from learner.rssm import RSSM
 from learner.world_model import BATCH_FIELDS, WorldModel
 
@@ -213,13 +213,23 @@ def test_deter_heads_predict_a_step_without_its_observation(algo):
         assert torch.equal(cont[:, -1], cont2[:, -1]) is same, inputs
 
 
-def test_deter_heads_take_imagined_one_hot_features():
-    wm = WorldModel(*OBS["vector"], A, config("dreamerv3", overrides=["world_model.head_inputs=deter"]))
-    state = wm.rssm.initial(3)
-    state["stoch"][..., 0] = 1.0
+def test_deter_heads_take_imagined_one_hot_features_and_train():
+    agent = make_agent("grid", "dreamerv3", overrides=["world_model.head_inputs=deter"])
+    wm = agent.world_model
+    with torch.no_grad():
+        wm.reward_head.net[-1].weight.normal_()  # zero-initialised: any input would give 0
+    gen = torch.Generator().manual_seed(0)
+    state = wm.rssm.initial(GATHER_MIN_ROWS)  # enough rows for OneHotFeat's gathers
+    state["deter"] = torch.randn(state["deter"].shape, generator=gen)
+    state["stoch"] = F.one_hot(torch.randint(0, state["stoch"].shape[-1], state["stoch"].shape[:-1],
+                                             generator=gen), state["stoch"].shape[-1]).float()
     onehot, dense = wm.rssm.onehot_feat(state), wm.rssm.feat(state)
+    assert wm.reward(dense).std() > 0
     torch.testing.assert_close(wm.reward(onehot), wm.reward(dense))
     torch.testing.assert_close(wm.cont(onehot), wm.cont(dense))
+    out = agent.update(make_batch("grid"))
+    assert_finite_scalars(out)
+    assert out["reward_loss"] > 0 and out["task_actor_grad_norm"] > 0
 
 
 # --- 2. observation kinds ------------------------------------------------------------------
