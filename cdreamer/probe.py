@@ -60,8 +60,7 @@ def world_model_losses(agent: Agent, episodes: list[dict[str, np.ndarray]]) -> d
     totals = dict.fromkeys(LOSSES, 0.0)
     with torch.no_grad():
         for episode in episodes:
-            batch = {k: torch.as_tensor(v)[None] for k, v in episode.items() if k != "is_last"}
-            _, metrics, _ = agent.world_model.loss(batch)
+            _, metrics, _ = agent.world_model.loss(_batch(episode))
             for k in LOSSES:
                 totals[k] += float(metrics.get(k, 0.0)) / len(episodes)
     return totals
@@ -76,9 +75,8 @@ def goal_imagination(agent: Agent, episodes: list[dict[str, np.ndarray]]) -> dic
             end = len(episode["reward"]) - 1
             if not (episode["is_terminal"][end] and episode["reward"][end] > 0) or end < 1:
                 continue
-            batch = {k: torch.as_tensor(v)[None] for k, v in episode.items() if k != "is_last"}
-            post, prior = rssm.observe(wm.encoder(batch["obs"]), batch["action"].float(),
-                                       batch["is_first"])
+            batch = _batch(episode)
+            post, prior = _observe(agent, batch)
             found["goal_kl"].append(float(categorical_kl(post["logits"], prior["logits"])[0, end]))
             found["goal_reward_posterior"].append(float(wm.reward(rssm.feat(_at(post, end, 1)))[0]))
             action = batch["action"][:, end].float().expand(GOAL_SAMPLES, -1)
@@ -98,9 +96,8 @@ def grid_decoding(agent: Agent, episodes: list[dict[str, np.ndarray]]) -> dict[i
     cells, right = {}, {}
     with torch.no_grad():
         for episode in episodes:
-            batch = {k: torch.as_tensor(v)[None] for k, v in episode.items() if k != "is_last"}
-            post, _ = wm.rssm.observe(wm.encoder(batch["obs"]), batch["action"].float(),
-                                      batch["is_first"])
+            batch = _batch(episode)
+            post, _ = _observe(agent, batch)
             truth = batch["obs"][..., 0].long()
             correct = wm.decoder(wm.rssm.feat(post))[..., 0, :].argmax(-1) == truth
             for value in truth.unique().tolist():
@@ -120,6 +117,17 @@ def _worst(decoded: dict[int, list] | None) -> str:
 def _name(value: int) -> str:
     """A MiniHack character as itself, other values as numbers."""
     return repr(chr(value)) if 33 <= value < 127 else str(value)
+
+
+def _batch(episode: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    """One episode's fields [T, ...] as a batch of one sequence [1, T, ...]."""
+    return {k: torch.as_tensor(v)[None] for k, v in episode.items() if k != "is_last"}
+
+
+def _observe(agent: Agent, batch: dict[str, torch.Tensor]) -> tuple[dict, dict]:
+    """The world model's posteriors and priors [1, T, ...] of a batch of one sequence."""
+    wm = agent.world_model
+    return wm.rssm.observe(wm.encoder(batch["obs"]), batch["action"].float(), batch["is_first"])
 
 
 def _at(states: dict[str, torch.Tensor], t: int, n: int) -> dict[str, torch.Tensor]:
