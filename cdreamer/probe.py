@@ -107,14 +107,15 @@ def grid_decoding(agent: Agent, episodes: list[dict[str, np.ndarray]]) -> dict[i
     return {v: [cells[v], right[v] / cells[v]] for v in sorted(cells)}
 
 
-def _worst(decoded: dict[int, list] | None) -> str:
+def worst_decoded(decoded: dict[int, list] | None) -> str:
+    """The WORST_DECODED values `grid_decoding` draws right least often, with accuracy and cells."""
     if not decoded:
         return "-"
     worst = sorted(decoded.items(), key=lambda kv: (kv[1][1], -kv[1][0]))[:WORST_DECODED]
-    return ", ".join(f"{_name(int(v))} {acc:.2f} of {n}" for v, (n, acc) in worst)  # JSON: str keys
+    return ", ".join(f"{char_name(int(v))} {acc:.2f} of {n}" for v, (n, acc) in worst)  # JSON: str keys
 
 
-def _name(value: int) -> str:
+def char_name(value: int) -> str:
     """A MiniHack character as itself, other values as numbers."""
     return repr(chr(value)) if 33 <= value < 127 else str(value)
 
@@ -191,7 +192,7 @@ def table(rows: list[dict]) -> str:
         cells = [f"{r[k]:.3g} ({r[k] / lowest[r['task'], k]:.1f}x)" if lowest[r["task"], k] > 0
                  else f"{r[k]:.3g}" for k in LOSSES]
         cells += [str(r["goal_steps"]), *("-" if r[k] is None else f"{r[k]:.3g}" for k in GOAL),
-                  _worst(r["decoded"])]
+                  worst_decoded(r["decoded"])]
         lines.append(f"| {r['run']} | {r['updates']} | {r['task']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -193,11 +193,7 @@ class Agent(nn.Module):
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         """One training step on a replay batch; returns its metrics."""
         batch = sequence_starts(batch)
-        metrics = {}
-        wm_loss, wm_metrics, post = self.world_model.loss(batch)
-        wm_loss = wm_loss + self._l2("world_model.")
-        metrics.update(wm_metrics, world_model_loss=wm_loss,
-                       world_model_grad_norm=self._step(("world_model", wm_loss, self.world_model))[0])
+        metrics, post = self.world_model_step(batch)
 
         mask = batch["valid"].bool() if "valid" in batch else torch.ones_like(batch["is_first"]).bool()
         if self.explore is not None:
@@ -222,6 +218,15 @@ class Agent(nn.Module):
             behavior.update_slow_critic()
         self.updates += 1
         return {k: float(v.detach()) for k, v in metrics.items()}
+
+    def world_model_step(self, batch: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict]:
+        """The world model's part of `update` on a batch whose sequences start is_first: its
+        loss and optimiser step; (metrics, posterior states [B, T, ...])."""
+        loss, metrics, post = self.world_model.loss(batch)
+        loss = loss + self._l2("world_model.")
+        metrics.update(world_model_loss=loss,
+                       world_model_grad_norm=self._step(("world_model", loss, self.world_model))[0])
+        return metrics, post
 
     def _behaviors(self):
         """(name, actor-critic, reward_fn) for each policy being trained this step."""

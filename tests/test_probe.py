@@ -169,11 +169,11 @@ def test_goal_imagination_counts_the_goal_steps_and_scores_them(tmp_path):
 
 
 def test_the_worst_decoded_values_come_first_and_other_observations_have_none():
-    from cdreamer.probe import _worst, grid_decoding
+    from cdreamer.probe import worst_decoded, grid_decoding
     decoded = {62: [625, 0.0], 46: [13840, 1.0], 60: [535, 0.0], 32: [30000, 0.99], 0: [10, 0.5]}
-    assert _worst(decoded) == "'>' 0.00 of 625, '<' 0.00 of 535, 0 0.50 of 10"
-    assert _worst(json.loads(json.dumps(decoded))) == _worst(decoded)  # rows read back from --out
-    assert _worst(None) == "-"
+    assert worst_decoded(decoded) == "'>' 0.00 of 625, '<' 0.00 of 535, 0 0.50 of 10"
+    assert worst_decoded(json.loads(json.dumps(decoded))) == worst_decoded(decoded)  # rows read back from --out
+    assert worst_decoded(None) == "-"
     cfg = load(["dreamerv3", "tiny"], ['run.tasks=["CartPole-v1"]', "run.steps_per_task=[1000]",
                                       "run.obs_mode=symbolic"])
     spec = sequence_spec(["CartPole-v1"], "symbolic")
