@@ -235,17 +235,23 @@ minigrid3-cpu:
         time_limit: 250}
   replay: {capacity_steps: 20000, prefill: 1000, fsync: false}
   eval: {every: 5000, episodes: 10}
-# minihack4-cpu: the paper's four tasks, symbolic (9 x 9 crops of character < 128 and colour
-# < 16), with minigrid3-cpu's model and loss settings; capacity a quarter of the env steps, as
-# the paper's 1M of 4M. Its tasks and budgets are being measured (docs/results/minihack-tasks).
+# minihack4-cpu: rooms, then rivers, as the paper's four tasks, symbolic (9 x 9 crops of
+# character < 128 and colour < 16), minigrid3-cpu's model and loss settings. The rooms are the
+# fixed-goal Room-5x5 and Room-15x15: in the paper's Room-Random and Room-Trap the goal moves
+# every episode, and this model's latents did not learn to draw it in 7k updates (the CPU's
+# hour); the fixed rooms are learned in 15k / 30k steps alone. Reward and continue from deter
+# (head_inputs): NLE blanks the frame of the winning step. Time limit 100, the paper's. Capacity
+# a quarter of the env steps, as the paper's 1M of 4M. The rivers are not yet learned at this
+# budget (River-Narrow 0.3 after 50k steps alone): docs/results/minihack-tasks.
 minihack4-cpu:
   presets: [dreamerv3, tiny]
   batch_length: 16
   model: {stoch: 16, classes: 16, grid_values: 128}
-  world_model: {lr: 3.0e-4}
+  world_model: {lr: 3.0e-4, head_inputs: deter}
   behavior: {discount: 0.99, actor_lr: 1.0e-4, critic_lr: 1.0e-4, entropy: 3.0e-3}
   train_ratio: 8.0
-  run: {tasks: [minihack4], steps_per_task: [50000], obs_mode: symbolic, envs_per_actor: 4,
-        time_limit: 250}
-  replay: {capacity_steps: 50000, prefill: 1000, fsync: false}
+  run: {tasks: [MiniHack-Room-5x5-v0, MiniHack-Room-15x15-v0, MiniHack-River-Narrow-v0, MiniHack-River-Monster-v0],
+        steps_per_task: [30000, 50000, 50000, 50000], obs_mode: symbolic, envs_per_actor: 4,
+        time_limit: 100}
+  replay: {capacity_steps: 45000, prefill: 1000, fsync: false}
   eval: {every: 10000, episodes: 10}

@@ -83,23 +83,26 @@ def line(row: dict) -> str:
 
 
 def table(paths: list[Path]) -> str:
-    """Markdown: one line per saved result, reconstruction loss / goal drawn at each measurement.
-    ValueError naming the file that is not a saved result."""
+    """Markdown: one line per saved result, its updates per second (measurements included) and
+    reconstruction loss / goal drawn at each measurement. ValueError naming a file that is not
+    a saved result."""
     reports = []
     for path in paths:
         try:
             report = json.loads(path.read_text())
+            last = report["rows"][-1]
             reports.append((report["task"], " ".join(report["presets"]), " ".join(report["overrides"]) or "-",
+                            f"{last['updates'] / last['seconds']:.1f}",
                             {int(r["updates"]): (float(r["recon_loss"]), r["goal_decoded"]) for r in report["rows"]}))
-        except (OSError, ValueError, KeyError, TypeError, RecursionError) as e:
+        except (OSError, ValueError, KeyError, TypeError, IndexError, ZeroDivisionError, RecursionError) as e:
             raise ValueError(f"{path}: not a saved result ({type(e).__name__}: {e})") from None
     updates = sorted({u for *_, at in reports for u in at})
-    lines = ["| task | presets | overrides | " + " | ".join(map(str, updates)) + " |",
-             "|---|---|---|" + "---|" * len(updates)]
-    for task, presets, overrides, at in reports:
+    lines = ["| task | presets | overrides | updates/s | " + " | ".join(map(str, updates)) + " |",
+             "|---|---|---|---|" + "---|" * len(updates)]
+    for task, presets, overrides, rate, at in reports:
         cells = [f"{at[u][0]:.2f} / " + ("-" if at[u][1] is None else f"{at[u][1]:.2f}") if u in at else ""
                  for u in updates]
-        lines.append(f"| {task} | {presets} | {overrides} | " + " | ".join(cells) + " |")
+        lines.append(f"| {task} | {presets} | {overrides} | {rate} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

@@ -36,7 +36,9 @@ def test_world_model_trains_alone_and_reports_the_goal_cells(tmp_path, capsys):
     goal_world_model.main(["--table", str(out)])
     printed = capsys.readouterr().out
     loss, drawn = rows[1]["recon_loss"], rows[1]["goal_decoded"]
-    assert f"| {ROOM} | minihack4-cpu | world_model.lr=1e-3 | " in printed and f"{loss:.2f} / {drawn:.2f} |" in printed
+    rate = rows[1]["updates"] / rows[1]["seconds"]
+    assert f"| {ROOM} | minihack4-cpu | world_model.lr=1e-3 | {rate:.1f} | " in printed
+    assert f"{loss:.2f} / {drawn:.2f} |" in printed
 
 
 def test_held_out_episodes_are_not_training_episodes():
