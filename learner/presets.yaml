@@ -238,11 +238,11 @@ minigrid3-cpu:
 # minihack4-cpu: rooms, then rivers, as the paper's four tasks, symbolic (9 x 9 crops of
 # character < 128 and colour < 16), minigrid3-cpu's model and loss settings. The rooms are the
 # fixed-goal Room-5x5 and Room-15x15: in the paper's Room-Random and Room-Trap the goal moves
-# every episode, and this model's latents did not learn to draw it in 7k updates (the CPU's
-# hour); the fixed rooms are learned in 15k / 30k steps alone. Reward and continue from deter
-# (head_inputs): NLE blanks the frame of the winning step. Time limit 100, the paper's. Capacity
-# a quarter of the env steps, as the paper's 1M of 4M. The rivers are not yet learned at this
-# budget (River-Narrow 0.3 after 50k steps alone): docs/results/minihack-tasks.
+# every episode, and this model's latents did not learn to draw it in 7.2k updates (40 min);
+# the fixed rooms are learned alone from 10k / 30k steps. Reward and continue from deter
+# (head_inputs): NLE blanks the frame of the winning step. Time limit 100, the authors'.
+# Capacity a quarter of the env steps, as the paper's 1M of 4M. The rivers are not yet learned
+# at this budget (River-Narrow 0.3 after 50k steps alone): docs/results/minihack-tasks.
 minihack4-cpu:
   presets: [dreamerv3, tiny]
   batch_length: 16
