@@ -242,7 +242,8 @@ minigrid3-cpu:
 # the fixed rooms are learned alone from 10k / 30k steps. Reward and continue from deter
 # (head_inputs): NLE blanks the frame of the winning step. Time limit 100, the authors'.
 # Capacity a quarter of the env steps, as the paper's 1M of 4M. The rivers are not yet learned
-# at this budget (River-Narrow 0.3 after 50k steps alone): docs/results/minihack-tasks.
+# at this budget (after 50k steps alone River-Narrow 0.3, River-Monster 0.0):
+# docs/results/minihack-tasks.
 minihack4-cpu:
   presets: [dreamerv3, tiny]
   batch_length: 16
