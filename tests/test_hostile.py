@@ -169,10 +169,18 @@ def test_a_stream_cannot_stage_more_than_twice_the_buffer(start_server):
     incoming = server.data_dir / "incoming"
     most, done = [0], threading.Event()
 
+    def staged() -> int:
+        size = 0
+        for f in incoming.iterdir():
+            try:
+                size += f.stat().st_size
+            except FileNotFoundError:  # committed or dropped between the listing and the stat
+                pass
+        return size
+
     def watch():
         while not done.is_set():
-            size = sum(f.stat().st_size for f in incoming.iterdir() if f.exists())
-            most[0] = max(most[0], size)
+            most[0] = max(most[0], staged())
             time.sleep(0.002)
 
     watcher = threading.Thread(target=watch)
