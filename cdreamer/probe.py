@@ -112,10 +112,10 @@ def worst_decoded(decoded: dict[int, list] | None) -> str:
     if not decoded:
         return "-"
     worst = sorted(decoded.items(), key=lambda kv: (kv[1][1], -kv[1][0]))[:WORST_DECODED]
-    return ", ".join(f"{char_name(int(v))} {acc:.2f} of {n}" for v, (n, acc) in worst)  # JSON: str keys
+    return ", ".join(f"{_name(int(v))} {acc:.2f} of {n}" for v, (n, acc) in worst)  # JSON: str keys
 
 
-def char_name(value: int) -> str:
+def _name(value: int) -> str:
     """A MiniHack character as itself, other values as numbers."""
     return repr(chr(value)) if 33 <= value < 127 else str(value)
 
