@@ -26,6 +26,9 @@ MINIHACK = {
     ]
 }
 DOORKEY_9X9 = "MiniGrid-DoorKey-9x9"  # ours: minigrid registers no 9x9 DoorKey
+# Ours: MiniHack's River-Narrow (a river 2 wide, boulders to push in) shrunk to 10 x 5, alone
+# and with one random monster; see _small_river.
+SMALL_RIVERS = {"MiniHack-River-Narrow-10x5": 0, "MiniHack-River-Narrow-Monster-10x5": 1}
 MINIGRID_CROSSINGS = ["MiniGrid-SimpleCrossingS9N1-v0", "MiniGrid-LavaCrossingS9N1-v0"]
 
 TASK_SEQUENCES: dict[str, list[str]] = {
@@ -59,6 +62,25 @@ def _custom_minigrid(task: str):
     return None
 
 
+def _small_river(monsters: int) -> str:
+    """MiniHack's River layout (minihack/envs/river.py) at 10 x 5: start and 4 boulders at
+    random left of a river 2 wide, the goal 2 cells beyond it, `monsters` random monsters.
+    Crossing takes two boulders pushed into the same row."""
+    from minihack import LevelGenerator
+
+    width, height, river = 10, 5, 2
+    bank = width - 3 - river  # the start bank's width; the goal bank is 3 wide
+    level = LevelGenerator(map="\n".join(["." * bank + "W" * river + "..."] * height))
+    level.set_start_rect((0, 0), (bank - 1, height - 1))
+    level.set_area_variable("$boulder_area", type="fillrect", x1=1, y1=1, x2=bank - 1, y2=height - 2)
+    for _ in range(4):
+        level.add_object_area("$boulder_area", name="boulder", symbol="`")
+    for _ in range(monsters):
+        level.add_monster()
+    level.add_goal_pos((width - 1, height // 2))
+    return level.get_des()
+
+
 def _is_image(space: gym.Space) -> bool:
     return isinstance(space, gym.spaces.Box) and space.dtype == np.uint8 and len(space.shape) == 3
 
@@ -87,10 +109,15 @@ def _build(task: str, obs_mode: str) -> tuple[gym.Env, Callable[[object], np.nda
         import minihack  # noqa: F401  (registers the MiniHack ids)
 
         keys = ("pixel_crop",) if obs_mode == "pixels" else ("chars_crop", "colors_crop")
-        env = gym.make(
-            task, observation_keys=keys, reward_win=1, reward_lose=0,
-            penalty_step=-0.001, character="mon-hum-neu-mal",
-        )
+        options = dict(observation_keys=keys, reward_win=1, reward_lose=0, penalty_step=-0.001,
+                       character="mon-hum-neu-mal")
+        if task in SMALL_RIVERS:  # built directly: gym.make keeps max_episode_steps for itself
+            from minihack import MiniHackNavigation
+
+            env = MiniHackNavigation(des_file=_small_river(SMALL_RIVERS[task]),
+                                     max_episode_steps=350, **options)  # River's own limit
+        else:
+            env = gym.make(task, **options)
         if obs_mode == "pixels":
             return env, lambda o: _resize(o["pixel_crop"]), PIXELS
         return env, lambda o: np.stack([o["chars_crop"], o["colors_crop"]], -1), MINIHACK_SYMBOLIC
@@ -196,7 +223,8 @@ class DreamerEnv:
 
 def make_env(task: str, obs_mode: str = "pixels", time_limit: int = 100,
              seed: int | None = None, action_dim: int | None = None) -> DreamerEnv:
-    """`task` is a TASK_SEQUENCES member, "MiniGrid-DoorKey-9x9" or any Gymnasium id."""
+    """`task` is a TASK_SEQUENCES member, one of our layouts ("MiniGrid-DoorKey-9x9",
+    SMALL_RIVERS, ...) or any Gymnasium id."""
     if not isinstance(task, str) or not task:
         raise ValueError(f"task: must be a non-empty string, got {task!r}")
     return DreamerEnv(task, obs_mode, time_limit, seed, action_dim)

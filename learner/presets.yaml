@@ -238,11 +238,12 @@ minigrid3-cpu:
 # minihack4-cpu: rooms, then rivers, as the paper's four tasks, symbolic (9 x 9 crops of
 # character < 128 and colour < 16), minigrid3-cpu's model and loss settings. The rooms are the
 # fixed-goal Room-5x5 and Room-15x15: in the paper's Room-Random and Room-Trap the goal moves
-# every episode, and this model's latents did not learn to draw it in 7.2k updates (40 min);
-# the fixed rooms are learned alone from 10k / 30k steps. Reward and continue from deter
-# (head_inputs): NLE blanks the frame of the winning step. Time limit 100, the authors'.
-# Capacity a quarter of the env steps, as the paper's 1M of 4M. The rivers are not yet learned
-# at this budget (after 50k steps alone River-Narrow 0.3, River-Monster 0.0):
+# every episode, and this model's latents did not learn to draw it in 7.2k updates (40 min).
+# The rivers are ours, MiniHack's River-Narrow shrunk to 10 x 5, alone and with a monster
+# (actors.envs.SMALL_RIVERS): the paper's 25 x 7 rivers were not learned in 50k steps alone.
+# Alone, the rooms are learned from 10k / 30k steps, the small rivers reach 0.7 / 0.5 at 50k.
+# Reward and continue from deter (head_inputs): NLE blanks the frame of the winning step. Time
+# limit 100, the authors'. Capacity a quarter of the env steps, as the paper's 1M of 4M.
 # docs/results/minihack-tasks.
 minihack4-cpu:
   presets: [dreamerv3, tiny]
@@ -251,8 +252,9 @@ minihack4-cpu:
   world_model: {lr: 3.0e-4, head_inputs: deter}
   behavior: {discount: 0.99, actor_lr: 1.0e-4, critic_lr: 1.0e-4, entropy: 3.0e-3}
   train_ratio: 8.0
-  run: {tasks: [MiniHack-Room-5x5-v0, MiniHack-Room-15x15-v0, MiniHack-River-Narrow-v0, MiniHack-River-Monster-v0],
-        steps_per_task: [30000, 50000, 50000, 50000], obs_mode: symbolic, envs_per_actor: 4,
+  run: {tasks: [MiniHack-Room-5x5-v0, MiniHack-Room-15x15-v0, MiniHack-River-Narrow-10x5,
+                MiniHack-River-Narrow-Monster-10x5],
+        steps_per_task: [20000, 40000, 60000, 60000], obs_mode: symbolic, envs_per_actor: 4,
         time_limit: 100}
   replay: {capacity_steps: 45000, prefill: 1000, fsync: false}
   eval: {every: 10000, episodes: 10}

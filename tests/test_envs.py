@@ -5,7 +5,7 @@ import tempfile
 import numpy as np
 import pytest
 
-from actors.envs import TASK_SEQUENCES, PrivateTempdir, collect, make_env, sequence_spec
+from actors.envs import SMALL_RIVERS, TASK_SEQUENCES, PrivateTempdir, _small_river, collect, make_env, sequence_spec
 
 MINIGRID_TASKS = sorted(set(TASK_SEQUENCES["minigrid3"] + TASK_SEQUENCES["minigrid3-9x9"]))
 SHAPES = {
@@ -34,7 +34,7 @@ def check_layout(episode: dict, num_actions: int) -> None:
 
 
 SUITE_TASKS = [("minigrid", t, 7, 10) for t in MINIGRID_TASKS] + \
-    [("minihack", t, 8, 5) for t in TASK_SEQUENCES["minihack4"]]
+    [("minihack", t, 8, 5) for t in TASK_SEQUENCES["minihack4"] + list(SMALL_RIVERS)]
 
 
 @pytest.mark.parametrize("obs_mode", ["pixels", "symbolic"])
@@ -58,6 +58,31 @@ def test_minihack8_all_build():
         env = make_env(task, "symbolic")
         assert env.num_actions == 8 and env.reset(seed=1)["obs"].shape == (9, 9, 2)
         env.close()
+
+
+@pytest.mark.parametrize("monsters", [0, 1])
+def test_small_river_layout(monsters):
+    des = _small_river(monsters)
+    rows = des.split("\nMAP\n")[1].split("\nENDMAP")[0].split("\n")
+    assert rows == [".....WW..."] * 5  # 10 x 5: a bank of 5, a river 2 wide, a goal bank of 3
+    assert des.count('OBJECT:(\'`\',"boulder")') == 4 and "STAIR:(9, 2),down" in des
+    assert des.count("MONSTER") == monsters
+
+
+@pytest.mark.parametrize("task", list(SMALL_RIVERS))
+def test_small_river_is_crossable_and_keeps_rivers_step_limit(task):
+    """Random walks (fixed seeds) cross it sometimes (random success 0.14-0.15 in 100 steps);
+    the others end by drowning, a monster, or River's own limit of 350 steps: truncation."""
+    env = make_env(task, "symbolic", time_limit=400)
+    policy = random_policy(8, seed=0)
+    episodes = [collect(env, policy, seed=seed) for seed in range(40)]
+    env.close()
+    for episode in episodes:
+        check_layout(episode, 8)
+    won = [e for e in episodes if e["is_terminal"][-1] and e["reward"][-1] > 0]
+    timed_out = [e for e in episodes if not e["is_terminal"][-1]]
+    assert won and all(e["reward"][-1] == pytest.approx(1.0, abs=0.002) for e in won)
+    assert timed_out and all(len(e["obs"]) == 351 for e in timed_out)  # 350 steps, not ours
 
 
 def test_time_limit_is_truncation():
