@@ -63,9 +63,12 @@ def _custom_minigrid(task: str):
 
 
 def _small_river(monsters: int) -> str:
-    """MiniHack's River layout (minihack/envs/river.py) at 10 x 5: start and 4 boulders at
-    random left of a river 2 wide, the goal 2 cells beyond it, `monsters` random monsters.
-    Crossing takes two boulders pushed into the same row."""
+    """MiniHack's River-Narrow layout (minihack/envs/river.py, 25 x 7) at 10 x 5: start and 4
+    boulders at random left of a river 2 wide, the goal at the middle of the far edge (a bank 3
+    wide), `monsters` random monsters. Crossing takes at least two boulders pushed in (diagonal
+    pushes count; a boulder may sink without filling). Deliberately unlike the original: 4
+    boulders (its 5) on a far denser bank, and their area ends before the water (the
+    original's reaches into the river's first column, where a boulder is lost)."""
     from minihack import LevelGenerator
 
     width, height, river = 10, 5, 2
@@ -111,13 +114,16 @@ def _build(task: str, obs_mode: str) -> tuple[gym.Env, Callable[[object], np.nda
         keys = ("pixel_crop",) if obs_mode == "pixels" else ("chars_crop", "colors_crop")
         options = dict(observation_keys=keys, reward_win=1, reward_lose=0, penalty_step=-0.001,
                        character="mon-hum-neu-mal")
-        if task in SMALL_RIVERS:  # built directly: gym.make keeps max_episode_steps for itself
+        if task in SMALL_RIVERS:  # gym.make would take max_episode_steps for its own wrapper
             from minihack import MiniHackNavigation
 
             env = MiniHackNavigation(des_file=_small_river(SMALL_RIVERS[task]),
                                      max_episode_steps=350, **options)  # River's own limit
         else:
-            env = gym.make(task, **options)
+            try:
+                env = gym.make(task, **options)
+            except gym.error.Error as error:
+                raise ValueError(f"task: unknown task {task!r} ({error})") from error
         if obs_mode == "pixels":
             return env, lambda o: _resize(o["pixel_crop"]), PIXELS
         return env, lambda o: np.stack([o["chars_crop"], o["colors_crop"]], -1), MINIHACK_SYMBOLIC

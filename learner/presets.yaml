@@ -235,8 +235,8 @@ minigrid3-cpu:
         time_limit: 250}
   replay: {capacity_steps: 20000, prefill: 1000, fsync: false}
   eval: {every: 5000, episodes: 10}
-# minihack4-cpu: rooms, then rivers, as the paper's four tasks, symbolic (9 x 9 crops of
-# character < 128 and colour < 16), minigrid3-cpu's model and loss settings. The rooms are the
+# minihack4-cpu: rooms, then rivers, in the paper's order (not its four tasks), symbolic (9 x 9
+# crops of character < 128 and colour < 16), minigrid3-cpu's model and loss settings. Rooms: the
 # fixed-goal Room-5x5 and Room-15x15: in the paper's Room-Random and Room-Trap the goal moves
 # every episode, and this model's latents did not learn to draw it in 7.2k updates (40 min).
 # The rivers are ours, MiniHack's River-Narrow shrunk to 10 x 5, alone and with a monster

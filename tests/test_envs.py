@@ -66,7 +66,22 @@ def test_small_river_layout(monsters):
     rows = des.split("\nMAP\n")[1].split("\nENDMAP")[0].split("\n")
     assert rows == [".....WW..."] * 5  # 10 x 5: a bank of 5, a river 2 wide, a goal bank of 3
     assert des.count('OBJECT:(\'`\',"boulder")') == 4 and "STAIR:(9, 2),down" in des
+    assert "BRANCH:(0,0,4,4)" in des and "fillrect (1,1,4,3)" in des  # start bank; boulders off the water
     assert des.count("MONSTER") == monsters
+
+
+@pytest.mark.parametrize("monsters", [0, 1])
+def test_small_river_monster_appears(monsters):
+    from minihack import MiniHackNavigation
+
+    env = MiniHackNavigation(des_file=_small_river(monsters), observation_keys=("chars",))
+    seen = 0
+    for seed in range(10):
+        env.seed(seed, seed, False)
+        chars = env.reset()[0]["chars"]
+        seen += bool(set(chars.ravel().tolist()) - set(b" .`}>@"))  # beside map, goal, agent
+    env.close()
+    assert seen >= 3 if monsters else seen == 0  # 5 of these 10: out of sight behind boulders at times
 
 
 @pytest.mark.parametrize("task", list(SMALL_RIVERS))
@@ -116,7 +131,8 @@ def test_minihacks_own_step_limit_is_a_time_out_not_a_terminal_step():
     env.close()
 
 
-@pytest.mark.parametrize("task", ["MiniGrid-SimpleCrossingS9N1-v0", "MiniHack-Room-Random-15x15-v0"])
+@pytest.mark.parametrize("task", ["MiniGrid-SimpleCrossingS9N1-v0", "MiniHack-Room-Random-15x15-v0",
+                                  "MiniHack-River-Narrow-Monster-10x5"])
 def test_same_seed_same_episode(task):
     env = make_env(task, "symbolic", time_limit=15)
     first, again, other = (collect(env, random_policy(env.num_actions, 7), seed=s) for s in (11, 11, 12))
