@@ -105,6 +105,13 @@ def _minigrid_symbolic() -> gym.spaces.Box:
     return gym.spaces.Box(0, np.broadcast_to(high, (7, 7, 3)), (7, 7, 3), np.uint8)
 
 
+def _gym_make(task: str, **options) -> gym.Env:
+    try:
+        return gym.make(task, **options)
+    except gym.error.Error as error:
+        raise ValueError(f"task: unknown task {task!r} ({error})") from error
+
+
 def _build(task: str, obs_mode: str) -> tuple[gym.Env, Callable[[object], np.ndarray], gym.spaces.Box]:
     """The raw Gymnasium env, the function turning its observation into ours, and the space of
     ours (integer grids: their true value bounds)."""
@@ -120,10 +127,7 @@ def _build(task: str, obs_mode: str) -> tuple[gym.Env, Callable[[object], np.nda
             env = MiniHackNavigation(des_file=_small_river(SMALL_RIVERS[task]),
                                      max_episode_steps=350, **options)  # River's own limit
         else:
-            try:
-                env = gym.make(task, **options)
-            except gym.error.Error as error:
-                raise ValueError(f"task: unknown task {task!r} ({error})") from error
+            env = _gym_make(task, **options)
         if obs_mode == "pixels":
             return env, lambda o: _resize(o["pixel_crop"]), PIXELS
         return env, lambda o: np.stack([o["chars_crop"], o["colors_crop"]], -1), MINIHACK_SYMBOLIC
@@ -135,10 +139,7 @@ def _build(task: str, obs_mode: str) -> tuple[gym.Env, Callable[[object], np.nda
         if obs_mode == "pixels":
             return RGBImgPartialObsWrapper(env, tile_size=8), lambda o: _resize(o["image"]), PIXELS
         return env, lambda o: o["image"], _minigrid_symbolic()
-    try:
-        env = gym.make(task, render_mode="rgb_array" if obs_mode == "pixels" else None)
-    except gym.error.Error as error:
-        raise ValueError(f"task: unknown task {task!r} ({error})") from error
+    env = _gym_make(task, render_mode="rgb_array" if obs_mode == "pixels" else None)
     if obs_mode == "symbolic":
         if not isinstance(env.observation_space, gym.spaces.Box):
             env.close()
